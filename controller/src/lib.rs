@@ -1,0 +1,5 @@
+//! The paper's data-driven multi-step NMPC: SSMP offline model (LSTM + MLP), online residual
+//! MLP, gradient-descent NMPC with analytic Jacobians, and the PID baseline.
+//!
+//! Pure computation: no I/O in the hot path, no allocation per tick after construction.
+#![deny(missing_docs)]

@@ -1,0 +1,5 @@
+//! `gateway` command-line entry point.
+
+fn main() -> anyhow::Result<()> {
+    anyhow::bail!("gateway: no subcommands yet (the demo lands with the gateway issue)")
+}

@@ -1,0 +1,116 @@
+//! `vcan-runner`: builds the vcan test binaries and runs them on real SocketCAN, on the host
+//! when it has vcan, otherwise inside User-Mode Linux. Exits non-zero if any test fails or
+//! if vcan is available nowhere; it never skips.
+
+use std::path::PathBuf;
+use std::process::Command;
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, Result, bail};
+use clap::Parser;
+use vcan_tests::{Environment, detect, parse_cargo_messages, run_in_uml, run_on_host};
+
+#[derive(Parser, Debug)]
+#[command(about = "Run the vcan test suite on real SocketCAN (host vcan or User-Mode Linux)")]
+struct Args {
+    /// Build the test binaries with the release profile (timing tests want it).
+    #[arg(long)]
+    release: bool,
+    /// Use UML even when the host has vcan.
+    #[arg(long)]
+    force_uml: bool,
+    /// Give up on UML after this many seconds.
+    #[arg(long, default_value_t = 1800)]
+    timeout_s: u64,
+    /// Arguments passed to every test binary (after `--`), e.g. a test name filter.
+    #[arg(last = true)]
+    test_args: Vec<String>,
+}
+
+fn main() -> Result<()> {
+    let args = Args::parse();
+    let t0 = Instant::now();
+    let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
+    let mut build = Command::new(&cargo);
+    build.args([
+        "test",
+        "-p",
+        "vcan_tests",
+        "--features",
+        "vcan",
+        "--no-run",
+        "--message-format=json-render-diagnostics",
+    ]);
+    if args.release {
+        build.arg("--release");
+    }
+    let out = build
+        .stderr(std::process::Stdio::inherit())
+        .output()
+        .context("running cargo test --no-run")?;
+    if !out.status.success() {
+        bail!("building the vcan test binaries failed");
+    }
+    let bins = parse_cargo_messages(&String::from_utf8_lossy(&out.stdout))?;
+    if bins.is_empty() {
+        bail!("cargo built no vcan test binaries: nothing would be tested");
+    }
+    println!(
+        "vcan-runner: {} test binaries: {}",
+        bins.len(),
+        bins.iter()
+            .map(|b| b.name.as_str())
+            .collect::<Vec<_>>()
+            .join(", ")
+    );
+
+    let mut test_args = vec!["--test-threads=1".to_string(), "--nocapture".to_string()];
+    test_args.extend(args.test_args.iter().cloned());
+    let target_dir = std::env::var("CARGO_TARGET_DIR")
+        .map(PathBuf::from)
+        .unwrap_or_else(|_| PathBuf::from("target"));
+
+    let results = match detect(args.force_uml)? {
+        Environment::Host => {
+            println!("vcan-runner: host has vcan0/vcan1; running directly");
+            run_on_host(&bins, &test_args)?
+        }
+        Environment::Uml { kernel, modules } => {
+            println!(
+                "vcan-runner: host has no vcan; booting User-Mode Linux {} with modules {}",
+                kernel.display(),
+                modules.display()
+            );
+            let env: Vec<(String, String)> = ["RUST_LOG", "VCAN_TESTS_JSON"]
+                .iter()
+                .filter_map(|k| std::env::var(k).ok().map(|v| (k.to_string(), v)))
+                .chain([("VCAN_TESTS_IN_UML".to_string(), "1".to_string())])
+                .collect();
+            run_in_uml(
+                &kernel,
+                &modules,
+                &bins,
+                &test_args,
+                &env,
+                &target_dir.join("vcan-runner"),
+                Duration::from_secs(args.timeout_s),
+            )?
+        }
+    };
+    let mut failed = 0;
+    for r in &results {
+        let verdict = if r.passed() { "ok" } else { "FAILED" };
+        println!("vcan-runner: {:<24} {verdict} (exit {:?})", r.name, r.code);
+        failed += usize::from(!r.passed());
+    }
+    println!(
+        "vcan-runner: {} of {} binaries passed in {:.1} s",
+        results.len() - failed,
+        results.len(),
+        t0.elapsed().as_secs_f64()
+    );
+    if failed > 0 {
+        bail!("{failed} vcan test binaries failed");
+    }
+    Ok(())
+}
