@@ -31,6 +31,15 @@ fn main() -> Result<()> {
     let args = Args::parse();
     let t0 = Instant::now();
     let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
+    // The tests start the workspace's binaries (plant, gateway) as separate processes.
+    let mut bins_build = Command::new(&cargo);
+    bins_build.args(["build", "--workspace", "--bins"]);
+    if args.release {
+        bins_build.arg("--release");
+    }
+    if !bins_build.status().context("running cargo build --bins")?.success() {
+        bail!("building the workspace binaries failed");
+    }
     let mut build = Command::new(&cargo);
     build.args([
         "test",
@@ -69,6 +78,13 @@ fn main() -> Result<()> {
     let target_dir = std::env::var("CARGO_TARGET_DIR")
         .map(PathBuf::from)
         .unwrap_or_else(|_| PathBuf::from("target"));
+    let bin_dir = target_dir
+        .join(if args.release { "release" } else { "debug" })
+        .canonicalize()
+        .context("locating the binaries' directory")?;
+    // Test binaries find `plant` and `gateway` here, on the host and inside UML alike.
+    // SAFETY: single-threaded at this point; nothing else reads the environment concurrently.
+    unsafe { std::env::set_var("EXCAVATOR_BIN_DIR", &bin_dir) };
 
     let results = match detect(args.force_uml)? {
         Environment::Host => {
@@ -81,7 +97,7 @@ fn main() -> Result<()> {
                 kernel.display(),
                 modules.display()
             );
-            let env: Vec<(String, String)> = ["RUST_LOG", "VCAN_TESTS_JSON"]
+            let env: Vec<(String, String)> = ["RUST_LOG", "VCAN_TESTS_JSON", "EXCAVATOR_BIN_DIR"]
                 .iter()
                 .filter_map(|k| std::env::var(k).ok().map(|v| (k.to_string(), v)))
                 .chain([("VCAN_TESTS_IN_UML".to_string(), "1".to_string())])
