@@ -2,5 +2,68 @@
 //!
 //! It owns every byte that crosses the CAN bus or the UDP links: J1939 identifiers, the
 //! inclinometer, swing-encoder, valve-driver and engine messages, the CAN-over-UDP tunnel
-//! and the authenticated supervisory link. It opens no sockets and allocates nothing per frame.
+//! and the authenticated supervisory link. It opens no sockets and allocates nothing per frame;
+//! no decoder panics on any input (fuzzed, see `drivers/fuzz`).
+//!
+//! # Layout
+//! - [`frame`]: [`CanFrame`], the one frame type.
+//! - [`j1939`]: 29-bit ids (priority, PGN, PDU1/PDU2, SA) and the J1939 raw-range convention.
+//! - [`inclinometer`]: SSI (PGN 61459) and SSI2 (PGN 61481) slope sensors.
+//! - [`encoder`]: the swing encoder's proprietary-B message and multi-turn unwrapping.
+//! - [`valve`]: ISO 11783-7 Auxiliary Valve Command and Estimated Flow, `u` ↔ state + flow.
+//! - [`engine`]: TSC1 (counter + checksum, release frame, receiver check) and EEC1.
+//! - [`payload`]: the simulation-only grapple payload attach/release message.
+//! - [`config`]: [`BusConfig`], the `[bus]` table of the machine TOML.
+//! - [`busmap`]: [`BusMap`], the one dispatcher from frames to typed messages and back.
+//! - [`tunnel`]: cannelloni CAN-over-UDP datagrams.
+//! - [`link`]: authenticated supervisory-link packets with anti-replay.
+//! - [`error`]: the error types.
+//!
+//! # Conventions
+//! Joint order `[swing, boom, arm]`, angles in rad, `u > 0` extends (docs/contracts.md).
+//! J1939 byte numbers in comments are 1-based as the standard writes them; payloads are
+//! little-endian. The tunnel is big-endian, as cannelloni is.
 #![deny(missing_docs)]
+
+pub mod busmap;
+pub mod config;
+pub mod encoder;
+pub mod engine;
+pub mod error;
+pub mod frame;
+pub mod inclinometer;
+pub mod j1939;
+pub mod link;
+pub mod payload;
+pub mod tunnel;
+pub mod valve;
+
+pub use busmap::{BusMap, BusMessage, Inclinometer};
+pub use config::BusConfig;
+pub use error::{
+    ConfigError, DecodeError, Error, FrameError, IdError, KeyError, LinkError, TunnelError,
+};
+pub use frame::CanFrame;
+pub use j1939::{J1939Id, Param, Tx};
+
+/// A joint of the excavator, in the contract order `[swing, boom, arm]`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum Joint {
+    /// Upper-structure yaw (θ0).
+    Swing = 0,
+    /// Boom (θ1).
+    Boom = 1,
+    /// Arm (θ2).
+    Arm = 2,
+}
+
+impl Joint {
+    /// All joints in contract order.
+    pub const ALL: [Joint; 3] = [Joint::Swing, Joint::Boom, Joint::Arm];
+
+    /// Index 0, 1 or 2.
+    #[must_use]
+    pub const fn index(self) -> usize {
+        self as usize
+    }
+}

@@ -1,0 +1,429 @@
+//! The `[bus]` table of the machine TOML: every address, PGN, section number, priority and
+//! scale the codecs use. Deserialised with `deny_unknown_fields` and checked by
+//! [`BusConfig::validate`] right after parsing; [`crate::BusMap::new`] refuses an invalid one.
+//! Defaults are those of docs/contracts.md and are what `configs/excavator-22t.toml` ships.
+
+use serde::{Deserialize, Serialize};
+
+use crate::error::ConfigError;
+use crate::inclinometer::InclinometerKind;
+use crate::valve::{FailSafeMode, MAX_SECTION};
+
+/// Turning sense of the swing encoder relative to θ0 (positive counter-clockwise from above).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Direction {
+    /// Counts increase with θ0.
+    Normal,
+    /// Counts decrease with θ0.
+    Reversed,
+}
+
+/// One slope sensor.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct InclinometerConfig {
+    /// J1939 source address.
+    pub source_address: u8,
+    /// Which message it sends: `"ssi"` (PGN 61459) or `"ssi2"` (PGN 61481).
+    pub message: InclinometerKind,
+    /// Priority of its frames (used when the plant sends them).
+    pub priority: u8,
+}
+
+/// The swing encoder.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SwingEncoderConfig {
+    /// J1939 source address.
+    pub source_address: u8,
+    /// Proprietary-B PGN of its message (0xFF00..=0xFFFF).
+    pub pgn: u32,
+    /// Priority of its frames.
+    pub priority: u8,
+    /// Counts per revolution.
+    pub counts_per_rev: u32,
+    /// The position field wraps modulo this many counts: `counts_per_rev` for a single-turn
+    /// encoder, 2^32 for one that uses the whole u32. Must be a multiple of `counts_per_rev`.
+    pub position_modulus_counts: u64,
+    /// Turning sense.
+    pub direction: Direction,
+    /// Raw position at θ0 = 0.
+    pub zero_offset_counts: u32,
+    /// Scale of the signed speed field, rpm per bit.
+    pub speed_rpm_per_bit: f64,
+}
+
+impl Default for SwingEncoderConfig {
+    fn default() -> Self {
+        Self {
+            source_address: 0xE4,
+            pgn: crate::encoder::PGN_SWING_DEFAULT,
+            priority: 6,
+            counts_per_rev: 16384,
+            position_modulus_counts: 1 << 32,
+            direction: Direction::Normal,
+            zero_offset_counts: 0,
+            speed_rpm_per_bit: 0.01,
+        }
+    }
+}
+
+/// The valve driver and its sections.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ValveConfig {
+    /// J1939 source address of the valve driver (sender of estimated flow).
+    pub source_address: u8,
+    /// Valve section (0..=15) of the swing motor.
+    pub swing_section: u8,
+    /// Valve section of the boom cylinders.
+    pub boom_section: u8,
+    /// Valve section of the arm cylinder.
+    pub arm_section: u8,
+    /// Priority of the Auxiliary Valve Command frames.
+    pub command_priority: u8,
+    /// Priority of the Estimated Flow frames (used when the plant sends them).
+    pub estimated_flow_priority: u8,
+    /// Fail-safe mode written into every command.
+    pub fail_safe: FailSafeMode,
+}
+
+/// The engine ECU.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EngineConfig {
+    /// J1939 address of the engine ECU (TSC1 destination, EEC1 source).
+    pub source_address: u8,
+    /// Priority of TSC1 frames.
+    pub tsc1_priority: u8,
+    /// Priority of EEC1 frames (used when the plant sends them).
+    pub eec1_priority: u8,
+    /// TSC1 override control mode priority, 0 (highest) ..= 3 (low).
+    pub override_priority: u8,
+}
+
+/// The simulation-only payload message.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PayloadConfig {
+    /// Proprietary-B PGN (0xFF00..=0xFFFF).
+    pub pgn: u32,
+    /// Priority.
+    pub priority: u8,
+}
+
+/// The `[bus]` table.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct BusConfig {
+    /// J1939 source address of the gateway (sender of commands, TSC1 and payload).
+    pub gateway_address: u8,
+    /// Boom slope sensor.
+    pub boom_inclinometer: InclinometerConfig,
+    /// Arm slope sensor.
+    pub arm_inclinometer: InclinometerConfig,
+    /// Swing encoder.
+    pub swing_encoder: SwingEncoderConfig,
+    /// Valve driver.
+    pub valves: ValveConfig,
+    /// Engine ECU.
+    pub engine: EngineConfig,
+    /// Simulation payload message.
+    pub payload: PayloadConfig,
+}
+
+impl Default for BusConfig {
+    fn default() -> Self {
+        Self {
+            gateway_address: 0x27,
+            boom_inclinometer: InclinometerConfig {
+                source_address: 0xE2,
+                message: InclinometerKind::Ssi2,
+                priority: 3,
+            },
+            arm_inclinometer: InclinometerConfig {
+                source_address: 0xE3,
+                message: InclinometerKind::Ssi2,
+                priority: 3,
+            },
+            swing_encoder: SwingEncoderConfig::default(),
+            valves: ValveConfig {
+                source_address: 0x80,
+                swing_section: 0,
+                boom_section: 1,
+                arm_section: 2,
+                command_priority: 3,
+                estimated_flow_priority: 3,
+                fail_safe: FailSafeMode::Block,
+            },
+            engine: EngineConfig {
+                source_address: 0x00,
+                tsc1_priority: 3,
+                eec1_priority: 3,
+                override_priority: 0,
+            },
+            payload: PayloadConfig {
+                pgn: crate::payload::PGN_PAYLOAD_DEFAULT,
+                priority: 6,
+            },
+        }
+    }
+}
+
+fn field<T: core::fmt::Display>(field: &'static str, value: T, rule: &'static str) -> ConfigError {
+    ConfigError::Field {
+        field,
+        value: value.to_string(),
+        rule,
+    }
+}
+
+fn priority(name: &'static str, p: u8) -> Result<(), ConfigError> {
+    if (0..=7).contains(&p) {
+        Ok(())
+    } else {
+        Err(field(name, p, "J1939 priority must be 0..=7"))
+    }
+}
+
+fn address(name: &'static str, a: u8) -> Result<(), ConfigError> {
+    // 0xFE is the null address and 0xFF the global one: neither can be a source.
+    if (0..=0xFD).contains(&a) {
+        Ok(())
+    } else {
+        Err(field(
+            name,
+            format!("{a:#04x}"),
+            "source address must be 0x00..=0xFD",
+        ))
+    }
+}
+
+fn prop_b(name: &'static str, pgn: u32) -> Result<(), ConfigError> {
+    if (0xFF00..=0xFFFF).contains(&pgn) {
+        Ok(())
+    } else {
+        Err(field(
+            name,
+            format!("{pgn:#x}"),
+            "must be a proprietary-B PGN 0xFF00..=0xFFFF",
+        ))
+    }
+}
+
+impl BusConfig {
+    /// Checks every field; the error names the field path under `[bus]` and the value.
+    ///
+    /// # Errors
+    /// The first [`ConfigError`] found.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        let nodes: [(&'static str, u8); 6] = [
+            ("gateway_address", self.gateway_address),
+            (
+                "boom_inclinometer.source_address",
+                self.boom_inclinometer.source_address,
+            ),
+            (
+                "arm_inclinometer.source_address",
+                self.arm_inclinometer.source_address,
+            ),
+            (
+                "swing_encoder.source_address",
+                self.swing_encoder.source_address,
+            ),
+            ("valves.source_address", self.valves.source_address),
+            ("engine.source_address", self.engine.source_address),
+        ];
+        for (name, a) in nodes {
+            address(name, a)?;
+        }
+        for (i, (n1, a1)) in nodes.iter().enumerate() {
+            for (n2, a2) in &nodes[i + 1..] {
+                if a1 == a2 {
+                    return Err(ConfigError::Conflict {
+                        first: n1,
+                        second: n2,
+                        value: format!("{a1:#04x}"),
+                        rule: "every node needs its own source address",
+                    });
+                }
+            }
+        }
+        for (name, p) in [
+            (
+                "boom_inclinometer.priority",
+                self.boom_inclinometer.priority,
+            ),
+            ("arm_inclinometer.priority", self.arm_inclinometer.priority),
+            ("swing_encoder.priority", self.swing_encoder.priority),
+            ("valves.command_priority", self.valves.command_priority),
+            (
+                "valves.estimated_flow_priority",
+                self.valves.estimated_flow_priority,
+            ),
+            ("engine.tsc1_priority", self.engine.tsc1_priority),
+            ("engine.eec1_priority", self.engine.eec1_priority),
+            ("payload.priority", self.payload.priority),
+        ] {
+            priority(name, p)?;
+        }
+        let sections: [(&'static str, u8); 3] = [
+            ("valves.swing_section", self.valves.swing_section),
+            ("valves.boom_section", self.valves.boom_section),
+            ("valves.arm_section", self.valves.arm_section),
+        ];
+        for (name, s) in sections {
+            if !(0..=MAX_SECTION).contains(&s) {
+                return Err(field(name, s, "valve section must be 0..=15"));
+            }
+        }
+        for (i, (n1, s1)) in sections.iter().enumerate() {
+            for (n2, s2) in &sections[i + 1..] {
+                if s1 == s2 {
+                    return Err(ConfigError::Conflict {
+                        first: n1,
+                        second: n2,
+                        value: s1.to_string(),
+                        rule: "each joint needs its own valve section",
+                    });
+                }
+            }
+        }
+        if !(0..=3).contains(&self.engine.override_priority) {
+            return Err(field(
+                "engine.override_priority",
+                self.engine.override_priority,
+                "must be 0..=3",
+            ));
+        }
+        let e = &self.swing_encoder;
+        prop_b("swing_encoder.pgn", e.pgn)?;
+        prop_b("payload.pgn", self.payload.pgn)?;
+        if e.pgn == self.payload.pgn {
+            return Err(ConfigError::Conflict {
+                first: "swing_encoder.pgn",
+                second: "payload.pgn",
+                value: format!("{:#x}", e.pgn),
+                rule: "the two proprietary-B messages need distinct PGNs",
+            });
+        }
+        if !(2..=(1u32 << 31)).contains(&e.counts_per_rev) {
+            return Err(field(
+                "swing_encoder.counts_per_rev",
+                e.counts_per_rev,
+                "must be 2..=2^31",
+            ));
+        }
+        let m = e.position_modulus_counts;
+        if !(u64::from(e.counts_per_rev)..=(1u64 << 32)).contains(&m)
+            || !m.is_multiple_of(u64::from(e.counts_per_rev))
+        {
+            return Err(field(
+                "swing_encoder.position_modulus_counts",
+                m,
+                "must be a multiple of counts_per_rev and at most 2^32",
+            ));
+        }
+        if u64::from(e.zero_offset_counts) >= m {
+            return Err(field(
+                "swing_encoder.zero_offset_counts",
+                e.zero_offset_counts,
+                "must be below position_modulus_counts",
+            ));
+        }
+        if !(1e-6..=1000.0).contains(&e.speed_rpm_per_bit) {
+            return Err(field(
+                "swing_encoder.speed_rpm_per_bit",
+                e.speed_rpm_per_bit,
+                "must be in [1e-6, 1000]",
+            ));
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn defaults_are_valid_and_match_the_contract() {
+        let c = BusConfig::default();
+        c.validate().unwrap();
+        assert_eq!(
+            [
+                c.boom_inclinometer.source_address,
+                c.arm_inclinometer.source_address,
+                c.swing_encoder.source_address,
+                c.valves.source_address,
+                c.engine.source_address,
+                c.gateway_address
+            ],
+            [0xE2, 0xE3, 0xE4, 0x80, 0x00, 0x27]
+        );
+        assert_eq!(
+            [
+                c.valves.swing_section,
+                c.valves.boom_section,
+                c.valves.arm_section
+            ],
+            [0, 1, 2]
+        );
+    }
+
+    #[test]
+    fn errors_name_field_and_value() {
+        let mut c = BusConfig::default();
+        c.swing_encoder.speed_rpm_per_bit = f64::NAN;
+        assert_eq!(
+            c.validate().unwrap_err().to_string(),
+            "bus.swing_encoder.speed_rpm_per_bit = NaN: must be in [1e-6, 1000]"
+        );
+        let mut c = BusConfig::default();
+        c.valves.arm_section = 1;
+        assert_eq!(
+            c.validate().unwrap_err().to_string(),
+            "bus.valves.boom_section and bus.valves.arm_section both = 1: each joint needs its own valve section"
+        );
+        let mut c = BusConfig::default();
+        c.arm_inclinometer.source_address = 0xFF;
+        assert!(
+            c.validate()
+                .unwrap_err()
+                .to_string()
+                .starts_with("bus.arm_inclinometer.source_address = 0xff")
+        );
+        let mut c = BusConfig::default();
+        c.engine.source_address = 0x27;
+        assert!(matches!(
+            c.validate(),
+            Err(ConfigError::Conflict {
+                first: "gateway_address",
+                ..
+            })
+        ));
+        let mut c = BusConfig::default();
+        c.swing_encoder.position_modulus_counts = 16384 * 3 + 1;
+        assert!(
+            c.validate()
+                .unwrap_err()
+                .to_string()
+                .contains("position_modulus_counts = 49153")
+        );
+        let mut c = BusConfig::default();
+        c.payload.pgn = 0xFE30;
+        assert!(
+            c.validate()
+                .unwrap_err()
+                .to_string()
+                .contains("payload.pgn = 0xfe30")
+        );
+        let mut c = BusConfig::default();
+        c.valves.command_priority = 8;
+        assert!(c.validate().is_err());
+        let mut c = BusConfig::default();
+        c.valves.swing_section = 16;
+        assert!(c.validate().is_err());
+    }
+}

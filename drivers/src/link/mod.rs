@@ -1,0 +1,408 @@
+//! Supervisory link between the remote station and the gateway: versioned, authenticated UDP
+//! packets with a sequence number, a 64-packet anti-replay window and a maximum age.
+//!
+//! Packet layout (little-endian; design from `research/protocols_and_safety.md` §5):
+//!
+//! ```text
+//! off len field
+//!  0   2  magic "XL" (0x58 0x4C)
+//!  2   1  version = 1
+//!  3   1  suite: 1 = ChaCha20-Poly1305 (body encrypted), 2 = HMAC-SHA256 (body in clear)
+//!  4   1  kind: 1 goal, 2 mode request, 3 heartbeat, 4 telemetry
+//!  5   1  reserved, 0
+//!  6   2  body length
+//!  8   4  session id (sender picks a fresh random one at every start)
+//! 12   8  sequence number (per session, strictly increasing)
+//! 20   8  sender timestamp, ns (UNIX time; the two hosts' clocks must agree within max age)
+//! 28   n  body (see [`message`])
+//! 28+n    tag: 16 bytes (Poly1305) or 32 bytes (HMAC-SHA256)
+//! ```
+//!
+//! The 28 header bytes are authenticated (AEAD associated data, or HMAC input before the body).
+//! Keys: one pre-shared 32-byte key; each direction uses its own subkey
+//! `HMAC-SHA256(psk, "excavator-nmpc link v1 " + direction)`, so a packet can never be reflected
+//! back to its sender and the AEAD nonce `session ‖ seq` is never reused under one key.
+//!
+//! Receiving, in order: length, magic, version, suite, kind, body length; if the session is the
+//! current one, a window check (no state change); the tag; then the age; only then the window
+//! moves (RFC 4303 A2: verify before updating). A packet from a new session is accepted only
+//! if its timestamp is newer than the last accepted packet's, so old sessions cannot be
+//! replayed to reset the window. Everything is in place in the caller's buffer: no allocation.
+
+pub mod message;
+pub mod replay;
+
+use chacha20poly1305::aead::AeadInOut;
+use chacha20poly1305::{ChaCha20Poly1305, KeyInit, Nonce, Tag};
+use hmac::{Hmac, Mac};
+use sha2::Sha256;
+
+use crate::error::{KeyError, LinkError};
+pub use message::{
+    Goal, LinkMessage, MAX_BODY_LEN, MAX_WAYPOINTS, Marker, ModeRequest, OperatingMode, Telemetry,
+    Waypoint,
+};
+pub use replay::ReplayWindow;
+
+/// Magic bytes.
+pub const MAGIC: [u8; 2] = *b"XL";
+/// Protocol version.
+pub const VERSION: u8 = 1;
+/// Header length.
+pub const HEADER_LEN: usize = 28;
+/// Largest tag.
+pub const MAX_TAG_LEN: usize = 32;
+/// Largest packet; a receive buffer of this size always suffices.
+pub const MAX_PACKET_LEN: usize = HEADER_LEN + MAX_BODY_LEN + MAX_TAG_LEN;
+
+type HmacSha256 = Hmac<Sha256>;
+
+/// A pre-shared 32-byte key. `Debug` does not print it.
+#[derive(Clone, PartialEq, Eq)]
+pub struct LinkKey([u8; 32]);
+
+impl core::fmt::Debug for LinkKey {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        f.write_str("LinkKey(<redacted>)")
+    }
+}
+
+impl LinkKey {
+    /// A key from raw bytes.
+    #[must_use]
+    pub const fn from_bytes(bytes: [u8; 32]) -> Self {
+        Self(bytes)
+    }
+
+    /// Parses a key file's contents: 64 hex digits, surrounding whitespace ignored (reading
+    /// the file is the gateway's job).
+    ///
+    /// # Errors
+    /// [`KeyError`] for a wrong length, a non-hex character, or an all-zero key.
+    pub fn parse_hex(text: &str) -> Result<Self, KeyError> {
+        let t = text.trim();
+        if t.len() != 64 {
+            return Err(KeyError::Length(t.chars().count()));
+        }
+        let mut k = [0u8; 32];
+        for (i, pair) in t.as_bytes().chunks_exact(2).enumerate() {
+            let hi = hex_val(pair[0]).ok_or(KeyError::NotHex(2 * i))?;
+            let lo = hex_val(pair[1]).ok_or(KeyError::NotHex(2 * i + 1))?;
+            k[i] = hi << 4 | lo;
+        }
+        if k == [0; 32] {
+            return Err(KeyError::AllZero);
+        }
+        Ok(Self(k))
+    }
+
+    fn subkey(&self, dir: Direction) -> [u8; 32] {
+        let label: &[u8] = match dir {
+            Direction::StationToGateway => b"excavator-nmpc link v1 station->gateway",
+            Direction::GatewayToStation => b"excavator-nmpc link v1 gateway->station",
+        };
+        // A 32-byte key is always a valid HMAC key; the fallback is unreachable.
+        let Ok(mut mac) = <HmacSha256 as KeyInit>::new_from_slice(&self.0) else {
+            return [0; 32];
+        };
+        mac.update(label);
+        mac.finalize().into_bytes().into()
+    }
+}
+
+const fn hex_val(c: u8) -> Option<u8> {
+    match c {
+        b'0'..=b'9' => Some(c - b'0'),
+        b'a'..=b'f' => Some(c - b'a' + 10),
+        b'A'..=b'F' => Some(c - b'A' + 10),
+        _ => None,
+    }
+}
+
+/// Which way a packet travels.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum Direction {
+    /// Remote station → gateway (goals, mode, heartbeat).
+    StationToGateway,
+    /// Gateway → remote station (telemetry, heartbeat).
+    GatewayToStation,
+}
+
+/// Authentication suite.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum AuthSuite {
+    /// ChaCha20-Poly1305 AEAD, body encrypted, 16-byte tag.
+    #[serde(rename = "chacha20poly1305")]
+    ChaCha20Poly1305,
+    /// HMAC-SHA256, body in clear, 32-byte tag.
+    HmacSha256,
+}
+
+impl AuthSuite {
+    const fn id(self) -> u8 {
+        match self {
+            Self::ChaCha20Poly1305 => 1,
+            Self::HmacSha256 => 2,
+        }
+    }
+
+    /// Tag length in bytes.
+    #[must_use]
+    pub const fn tag_len(self) -> usize {
+        match self {
+            Self::ChaCha20Poly1305 => 16,
+            Self::HmacSha256 => 32,
+        }
+    }
+}
+
+#[derive(Clone)]
+enum Auth {
+    Aead(ChaCha20Poly1305),
+    Hmac(HmacSha256),
+}
+
+impl Auth {
+    fn new(key: &LinkKey, suite: AuthSuite, dir: Direction) -> Self {
+        let sub = key.subkey(dir);
+        match suite {
+            AuthSuite::ChaCha20Poly1305 => Self::Aead(ChaCha20Poly1305::new(&sub.into())),
+            AuthSuite::HmacSha256 => match <HmacSha256 as KeyInit>::new_from_slice(&sub) {
+                Ok(m) => Self::Hmac(m),
+                // 32 bytes is always a valid HMAC key.
+                Err(_) => Self::Aead(ChaCha20Poly1305::new(&sub.into())),
+            },
+        }
+    }
+}
+
+fn nonce(session: u32, seq: u64) -> Nonce {
+    let mut n = [0u8; 12];
+    n[..4].copy_from_slice(&session.to_le_bytes());
+    n[4..].copy_from_slice(&seq.to_le_bytes());
+    n.into()
+}
+
+/// Builds packets for one direction.
+#[derive(Clone)]
+pub struct LinkSender {
+    auth: Auth,
+    suite: AuthSuite,
+    session: u32,
+    next_seq: u64,
+}
+
+impl LinkSender {
+    /// A sender for `dir`, starting at sequence number 1. `session` must be fresh at every
+    /// start (random): with the same key, a repeated (session, seq) pair would reuse a nonce.
+    #[must_use]
+    pub fn new(key: &LinkKey, suite: AuthSuite, dir: Direction, session: u32) -> Self {
+        Self {
+            auth: Auth::new(key, suite, dir),
+            suite,
+            session,
+            next_seq: 1,
+        }
+    }
+
+    /// Sequence number the next packet will carry.
+    #[must_use]
+    pub const fn next_seq(&self) -> u64 {
+        self.next_seq
+    }
+
+    /// Seals `msg` stamped `t_send_ns` into `out`; returns the packet length.
+    ///
+    /// # Errors
+    /// [`LinkError::BufferTooSmall`], [`LinkError::SequenceExhausted`].
+    pub fn seal(
+        &mut self,
+        msg: &LinkMessage,
+        t_send_ns: u64,
+        out: &mut [u8],
+    ) -> Result<usize, LinkError> {
+        if self.next_seq == u64::MAX {
+            return Err(LinkError::SequenceExhausted);
+        }
+        let seq = self.next_seq;
+        let tag_len = self.suite.tag_len();
+        if out.len() < HEADER_LEN + tag_len {
+            return Err(LinkError::BufferTooSmall);
+        }
+        let room = out.len() - HEADER_LEN - tag_len;
+        let body_len = message::write_body(msg, &mut out[HEADER_LEN..HEADER_LEN + room])?;
+        let (header, rest) = out.split_at_mut(HEADER_LEN);
+        header[0..2].copy_from_slice(&MAGIC);
+        header[2] = VERSION;
+        header[3] = self.suite.id();
+        header[4] = msg.kind();
+        header[5] = 0;
+        header[6..8].copy_from_slice(&(body_len as u16).to_le_bytes());
+        header[8..12].copy_from_slice(&self.session.to_le_bytes());
+        header[12..20].copy_from_slice(&seq.to_le_bytes());
+        header[20..28].copy_from_slice(&t_send_ns.to_le_bytes());
+        let (body, tail) = rest.split_at_mut(body_len);
+        match &self.auth {
+            Auth::Aead(c) => {
+                let tag = c
+                    .encrypt_inout_detached(&nonce(self.session, seq), header, body.into())
+                    .map_err(|_| LinkError::Length(body_len))?;
+                tail[..16].copy_from_slice(&tag);
+            }
+            Auth::Hmac(m) => {
+                let mut m = m.clone();
+                m.update(header);
+                m.update(body);
+                tail[..32].copy_from_slice(&m.finalize().into_bytes());
+            }
+        }
+        self.next_seq += 1;
+        Ok(HEADER_LEN + body_len + tag_len)
+    }
+}
+
+/// Receiver limits.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ReceiverLimits {
+    /// Oldest acceptable packet, ns.
+    pub max_age_ns: u64,
+    /// Largest tolerated lead of the sender's clock, ns.
+    pub max_future_ns: u64,
+}
+
+/// An accepted packet.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Received {
+    /// The message.
+    pub msg: LinkMessage,
+    /// Its session.
+    pub session: u32,
+    /// Its sequence number.
+    pub seq: u64,
+    /// Sender timestamp, ns.
+    pub t_send_ns: u64,
+}
+
+/// Verifies packets of one direction.
+#[derive(Clone)]
+pub struct LinkReceiver {
+    auth: Auth,
+    suite: AuthSuite,
+    limits: ReceiverLimits,
+    session: Option<u32>,
+    window: ReplayWindow,
+    last_t_ns: u64,
+}
+
+impl LinkReceiver {
+    /// A receiver for packets travelling `dir`.
+    #[must_use]
+    pub fn new(key: &LinkKey, suite: AuthSuite, dir: Direction, limits: ReceiverLimits) -> Self {
+        Self {
+            auth: Auth::new(key, suite, dir),
+            suite,
+            limits,
+            session: None,
+            window: ReplayWindow::new(),
+            last_t_ns: 0,
+        }
+    }
+
+    /// The session currently accepted.
+    #[must_use]
+    pub const fn session(&self) -> Option<u32> {
+        self.session
+    }
+
+    /// Verifies (and, for the AEAD suite, decrypts in place) one datagram received at `now_ns`.
+    ///
+    /// # Errors
+    /// [`LinkError`]: length, magic, version, suite, kind, tag, replayed, stale, future,
+    /// old session, payload. The receiver's state changes only on success.
+    pub fn open(&mut self, packet: &mut [u8], now_ns: u64) -> Result<Received, LinkError> {
+        let tag_len = self.suite.tag_len();
+        if packet.len() < HEADER_LEN || packet.len() > MAX_PACKET_LEN {
+            return Err(LinkError::Length(packet.len()));
+        }
+        if packet[0..2] != MAGIC {
+            return Err(LinkError::Magic);
+        }
+        if packet[2] != VERSION {
+            return Err(LinkError::Version(packet[2]));
+        }
+        if packet[3] != self.suite.id() {
+            return Err(LinkError::Suite(packet[3]));
+        }
+        if packet.len() < HEADER_LEN + tag_len {
+            return Err(LinkError::Length(packet.len()));
+        }
+        let (header, rest) = packet.split_at_mut(HEADER_LEN);
+        let kind = header[4];
+        if !(1..=4).contains(&kind) {
+            return Err(LinkError::Kind(kind));
+        }
+        let body_len = usize::from(u16::from_le_bytes([header[6], header[7]]));
+        if header[5] != 0 || body_len + tag_len != rest.len() {
+            return Err(LinkError::Length(HEADER_LEN + rest.len()));
+        }
+        let session = u32::from_le_bytes([header[8], header[9], header[10], header[11]]);
+        let mut seq_b = [0u8; 8];
+        seq_b.copy_from_slice(&header[12..20]);
+        let seq = u64::from_le_bytes(seq_b);
+        let mut t_b = [0u8; 8];
+        t_b.copy_from_slice(&header[20..28]);
+        let t_send_ns = u64::from_le_bytes(t_b);
+        let same_session = self.session == Some(session);
+        if same_session && !self.window.check(seq) {
+            return Err(LinkError::Replayed(seq));
+        }
+        let (body, tag) = rest.split_at_mut(body_len);
+        match &self.auth {
+            Auth::Aead(c) => {
+                let tag = Tag::try_from(&tag[..]).map_err(|_| LinkError::Tag)?;
+                c.decrypt_inout_detached(&nonce(session, seq), header, body.into(), &tag)
+                    .map_err(|_| LinkError::Tag)?;
+            }
+            Auth::Hmac(m) => {
+                let mut m = m.clone();
+                m.update(header);
+                m.update(body);
+                m.verify_slice(tag).map_err(|_| LinkError::Tag)?;
+            }
+        }
+        if t_send_ns > now_ns {
+            let ahead_ns = t_send_ns - now_ns;
+            if ahead_ns > self.limits.max_future_ns {
+                return Err(LinkError::Future { ahead_ns });
+            }
+        } else {
+            let age_ns = now_ns - t_send_ns;
+            if age_ns > self.limits.max_age_ns {
+                return Err(LinkError::Stale {
+                    age_ns,
+                    max_ns: self.limits.max_age_ns,
+                });
+            }
+        }
+        if !same_session && self.session.is_some() && t_send_ns <= self.last_t_ns {
+            return Err(LinkError::OldSession(session));
+        }
+        let msg = message::read_body(kind, body)?;
+        if !same_session {
+            self.session = Some(session);
+            self.window = ReplayWindow::new();
+        }
+        self.window.accept(seq);
+        self.last_t_ns = self.last_t_ns.max(t_send_ns);
+        Ok(Received {
+            msg,
+            session,
+            seq,
+            t_send_ns,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests;

@@ -1,0 +1,335 @@
+//! Link tests. Crypto reference values come from Python's `hmac`/`hashlib` and the
+//! `cryptography` package's ChaCha20Poly1305 (an independent implementation), computed with
+//! the layout written out byte by byte below.
+
+use super::*;
+
+const KEY_HEX: &str = "000102030405060708090a0b0c0d0e0f101112131415161718191a1b1c1d1e1f";
+const LIMITS: ReceiverLimits = ReceiverLimits {
+    max_age_ns: 200_000_000,
+    max_future_ns: 50_000_000,
+};
+const T0: u64 = 1_000_000_000;
+
+fn key() -> LinkKey {
+    LinkKey::parse_hex(KEY_HEX).unwrap()
+}
+
+// Header of a heartbeat (counter 7), session 0x11223344, seq 1, t = 1e9 ns:
+//   58 4C          magic "XL"
+//   01             version
+//   02 / 01        suite HMAC-SHA256 / ChaCha20-Poly1305
+//   03             kind heartbeat
+//   00             reserved
+//   04 00          body length 4
+//   44 33 22 11    session 0x11223344 LE
+//   01 00 .. 00    seq 1 LE (8 bytes)
+//   00 CA 9A 3B 00 00 00 00   t = 1_000_000_000 = 0x3B9ACA00 LE
+// body: 07 00 00 00 (counter 7 LE)
+const HMAC_PACKET: [u8; 64] = [
+    0x58, 0x4C, 0x01, 0x02, 0x03, 0x00, 0x04, 0x00, 0x44, 0x33, 0x22, 0x11, 0x01, 0x00, 0x00, 0x00,
+    0x00, 0x00, 0x00, 0x00, 0x00, 0xCA, 0x9A, 0x3B, 0x00, 0x00, 0x00, 0x00, // header
+    0x07, 0x00, 0x00, 0x00, // body
+    // HMAC-SHA256(subkey, header || body), subkey = HMAC-SHA256(key, "excavator-nmpc link v1 station->gateway")
+    0xB1, 0x92, 0xDA, 0x66, 0x64, 0x61, 0xB7, 0xF2, 0xED, 0x2C, 0x25, 0x18, 0x26, 0xC7, 0x11, 0xF3,
+    0x7F, 0xB6, 0x98, 0xE1, 0xA6, 0x74, 0x32, 0xC4, 0x7B, 0xE3, 0xA7, 0x94, 0x2A, 0x1D, 0x4A, 0xCB,
+];
+
+const AEAD_PACKET: [u8; 48] = [
+    0x58, 0x4C, 0x01, 0x01, 0x03, 0x00, 0x04, 0x00, 0x44, 0x33, 0x22, 0x11, 0x01, 0x00, 0x00, 0x00,
+    0x00, 0x00, 0x00, 0x00, 0x00, 0xCA, 0x9A, 0x3B, 0x00, 0x00, 0x00, 0x00, // header = AAD
+    // ChaCha20-Poly1305(subkey, nonce = session LE || seq LE) of 07 00 00 00: ciphertext then tag
+    0x0A, 0x21, 0x01, 0xE7, 0xB4, 0x11, 0x99, 0xAD, 0xBC, 0x09, 0x02, 0xA1, 0xFC, 0xB3, 0x80, 0x6B,
+    0xA7, 0xF9, 0x4C, 0x2B,
+];
+
+#[test]
+fn subkey_matches_reference() {
+    let want = [
+        0x19, 0xca, 0x8b, 0xe1, 0xf6, 0x31, 0x7b, 0x08, 0xd0, 0x58, 0xd5, 0xc5, 0x97, 0x1f, 0xc9,
+        0xd5, 0xaa, 0x45, 0x48, 0x51, 0x4b, 0x0d, 0x13, 0xec, 0x02, 0x86, 0x92, 0x25, 0x16, 0x9a,
+        0xbd, 0xfc,
+    ];
+    assert_eq!(key().subkey(Direction::StationToGateway), want);
+    assert_ne!(key().subkey(Direction::GatewayToStation), want);
+}
+
+#[test]
+fn hand_vectors_seal_and_open() {
+    for (suite, want) in [
+        (AuthSuite::HmacSha256, &HMAC_PACKET[..]),
+        (AuthSuite::ChaCha20Poly1305, &AEAD_PACKET[..]),
+    ] {
+        let mut tx = LinkSender::new(&key(), suite, Direction::StationToGateway, 0x1122_3344);
+        let mut buf = [0u8; MAX_PACKET_LEN];
+        let n = tx
+            .seal(&LinkMessage::Heartbeat { counter: 7 }, T0, &mut buf)
+            .unwrap();
+        assert_eq!(&buf[..n], want, "{suite:?}");
+        let mut rx = LinkReceiver::new(&key(), suite, Direction::StationToGateway, LIMITS);
+        let mut p = want.to_vec();
+        let got = rx.open(&mut p, T0 + 1_000_000).unwrap();
+        assert_eq!(got.msg, LinkMessage::Heartbeat { counter: 7 });
+        assert_eq!((got.session, got.seq, got.t_send_ns), (0x1122_3344, 1, T0));
+    }
+}
+
+#[test]
+fn rejections_are_typed_and_leave_state_alone() {
+    let mut rx = LinkReceiver::new(
+        &key(),
+        AuthSuite::HmacSha256,
+        Direction::StationToGateway,
+        LIMITS,
+    );
+    let now = T0 + 1_000;
+    let mut p = HMAC_PACKET;
+    p[30] ^= 1; // body bit flip
+    assert_eq!(rx.open(&mut p, now), Err(LinkError::Tag));
+    let mut p = HMAC_PACKET;
+    p[60] ^= 0x80; // tag bit flip
+    assert_eq!(rx.open(&mut p, now), Err(LinkError::Tag));
+    let mut p = HMAC_PACKET;
+    p[2] = 2;
+    assert_eq!(rx.open(&mut p, now), Err(LinkError::Version(2)));
+    let mut p = HMAC_PACKET;
+    p[0] = b'Y';
+    assert_eq!(rx.open(&mut p, now), Err(LinkError::Magic));
+    let mut p = HMAC_PACKET;
+    assert_eq!(rx.open(&mut p[..63], now), Err(LinkError::Length(63)));
+    assert_eq!(rx.open(&mut [0u8; 10], now), Err(LinkError::Length(10)));
+    // The AEAD packet at an HMAC receiver: suite mismatch, no downgrade.
+    let mut p = AEAD_PACKET;
+    assert_eq!(rx.open(&mut p, now), Err(LinkError::Suite(1)));
+    // Wrong direction: a gateway->station receiver with the same PSK rejects the tag.
+    let mut other = LinkReceiver::new(
+        &key(),
+        AuthSuite::HmacSha256,
+        Direction::GatewayToStation,
+        LIMITS,
+    );
+    let mut p = HMAC_PACKET;
+    assert_eq!(other.open(&mut p, now), Err(LinkError::Tag));
+    // Stale and future.
+    let mut p = HMAC_PACKET;
+    assert_eq!(
+        rx.open(&mut p, T0 + 200_000_001),
+        Err(LinkError::Stale {
+            age_ns: 200_000_001,
+            max_ns: 200_000_000
+        })
+    );
+    let mut p = HMAC_PACKET;
+    assert_eq!(
+        rx.open(&mut p, T0 - 50_000_001),
+        Err(LinkError::Future {
+            ahead_ns: 50_000_001
+        })
+    );
+    // None of that moved the state: the genuine packet is accepted once, then replayed.
+    assert_eq!(rx.session(), None);
+    let mut p = HMAC_PACKET;
+    assert!(rx.open(&mut p, now).is_ok());
+    let mut p = HMAC_PACKET;
+    assert_eq!(rx.open(&mut p, now), Err(LinkError::Replayed(1)));
+}
+
+#[test]
+fn window_reorders_and_sessions_only_move_forward() {
+    let suite = AuthSuite::ChaCha20Poly1305;
+    let mut tx = LinkSender::new(&key(), suite, Direction::GatewayToStation, 1);
+    let mut rx = LinkReceiver::new(&key(), suite, Direction::GatewayToStation, LIMITS);
+    let mut pkts = Vec::new();
+    for i in 0..70u64 {
+        let mut b = [0u8; MAX_PACKET_LEN];
+        let n = tx
+            .seal(
+                &LinkMessage::Heartbeat { counter: i as u32 },
+                T0 + i,
+                &mut b,
+            )
+            .unwrap();
+        pkts.push(b[..n].to_vec());
+    }
+    let now = T0 + 100;
+    // Deliver 69 first, then 10 (69 - 10 = 59 < 64: inside the window), then 4 (65 back: outside).
+    assert!(rx.open(&mut pkts[69].clone(), now).is_ok());
+    assert!(rx.open(&mut pkts[10].clone(), now).is_ok());
+    assert_eq!(
+        rx.open(&mut pkts[10].clone(), now),
+        Err(LinkError::Replayed(11))
+    );
+    assert_eq!(
+        rx.open(&mut pkts[4].clone(), now),
+        Err(LinkError::Replayed(5))
+    );
+    // A restarted sender (new session, newer timestamps) is followed.
+    let mut tx2 = LinkSender::new(&key(), suite, Direction::GatewayToStation, 2);
+    let mut b = [0u8; MAX_PACKET_LEN];
+    let n = tx2
+        .seal(&LinkMessage::Heartbeat { counter: 0 }, T0 + 80, &mut b)
+        .unwrap();
+    assert_eq!(rx.open(&mut b[..n].to_vec(), now).unwrap().seq, 1);
+    assert_eq!(rx.session(), Some(2));
+    // The old session's packets, although authentic and fresh enough, are refused now.
+    assert_eq!(
+        rx.open(&mut pkts[20].clone(), now),
+        Err(LinkError::OldSession(1))
+    );
+}
+
+#[test]
+fn every_message_round_trips() {
+    let wp = |x: f32, m| Waypoint {
+        q_rad: [x, 0.5, -1.5],
+        max_speed_rad_s: 0.3,
+        marker: m,
+    };
+    let msgs = [
+        LinkMessage::Goal(Goal::Joints {
+            goal_id: 9,
+            q_rad: [0.1, 0.2, -1.0],
+        }),
+        LinkMessage::Goal(
+            Goal::task(
+                10,
+                &[
+                    wp(0.0, Marker::None),
+                    wp(1.0, Marker::Grasp),
+                    wp(2.0, Marker::Release),
+                ],
+            )
+            .unwrap(),
+        ),
+        LinkMessage::Goal(Goal::task(11, &[wp(0.5, Marker::Grasp); MAX_WAYPOINTS]).unwrap()),
+        LinkMessage::Mode(ModeRequest::Idle),
+        LinkMessage::Mode(ModeRequest::Run),
+        LinkMessage::Mode(ModeRequest::Collect),
+        LinkMessage::Mode(ModeRequest::Reset),
+        LinkMessage::Mode(ModeRequest::Stop),
+        LinkMessage::Heartbeat { counter: u32::MAX },
+        LinkMessage::Telemetry(Telemetry {
+            mode: OperatingMode::Faulted,
+            q_rad: [1.0, 2.0, 3.0],
+            qd_rad_s: [-1.0, 0.0, 1.0],
+            u: [0.5, -0.5, 0.0],
+            engine_rpm: 1450.0,
+            faults: 0x8000_0001,
+            counters: [1, 2, 3, 4],
+            goal_id: 10,
+            waypoint: 2,
+        }),
+    ];
+    for suite in [AuthSuite::HmacSha256, AuthSuite::ChaCha20Poly1305] {
+        let mut tx = LinkSender::new(&key(), suite, Direction::StationToGateway, 77);
+        let mut rx = LinkReceiver::new(&key(), suite, Direction::StationToGateway, LIMITS);
+        for m in &msgs {
+            let mut b = [0u8; MAX_PACKET_LEN];
+            let n = tx.seal(m, T0, &mut b).unwrap();
+            assert_eq!(rx.open(&mut b[..n], T0).unwrap().msg, *m);
+        }
+    }
+    assert!(Goal::task(1, &[]).is_err());
+    assert!(Goal::task(1, &[wp(0.0, Marker::None); MAX_WAYPOINTS + 1]).is_err());
+    // A full task is the largest body: 6 + 17 * 16 = 278 bytes; packet 28 + 278 + 32 = 338.
+    let mut tx = LinkSender::new(
+        &key(),
+        AuthSuite::HmacSha256,
+        Direction::StationToGateway,
+        1,
+    );
+    let mut b = [0u8; MAX_PACKET_LEN];
+    assert_eq!(tx.seal(&msgs[2], T0, &mut b), Ok(MAX_PACKET_LEN));
+    assert_eq!(
+        tx.seal(&msgs[2], T0, &mut b[..MAX_PACKET_LEN - 1]),
+        Err(LinkError::BufferTooSmall)
+    );
+}
+
+#[test]
+fn authentic_but_malformed_bodies_are_rejected() {
+    // The sender refuses nothing at the body level, so build authentic packets with bad bodies
+    // by sealing a heartbeat and rewriting kind/body before the tag is computed: use the HMAC
+    // suite and recompute the tag with the sender's own key schedule.
+    let sub = key().subkey(Direction::StationToGateway);
+    let make = |kind: u8, body: &[u8]| {
+        let mut p = vec![0x58, 0x4C, 1, 2, kind, 0];
+        p.extend_from_slice(&(body.len() as u16).to_le_bytes());
+        p.extend_from_slice(&5u32.to_le_bytes());
+        p.extend_from_slice(&1u64.to_le_bytes());
+        p.extend_from_slice(&T0.to_le_bytes());
+        p.extend_from_slice(body);
+        let mut m = <HmacSha256 as KeyInit>::new_from_slice(&sub).unwrap();
+        m.update(&p);
+        let tag = m.finalize().into_bytes();
+        p.extend_from_slice(&tag);
+        p
+    };
+    let open = |mut p: Vec<u8>| {
+        LinkReceiver::new(
+            &key(),
+            AuthSuite::HmacSha256,
+            Direction::StationToGateway,
+            LIMITS,
+        )
+        .open(&mut p, T0)
+    };
+    // Mode 9 does not exist.
+    assert_eq!(open(make(2, &[9])), Err(LinkError::Payload("mode")));
+    // Joint goal with a NaN target: goal_id 1, form 0, n 1, then q = [NaN, 0, 0].
+    let mut g = vec![1, 0, 0, 0, 0, 1];
+    g.extend_from_slice(&f32::NAN.to_le_bytes());
+    g.extend_from_slice(&[0; 8]);
+    assert_eq!(open(make(1, &g)), Err(LinkError::Payload("goal.q_rad")));
+    // Task waypoint with max speed 0.
+    let mut t = vec![1, 0, 0, 0, 1, 1];
+    t.extend_from_slice(&[0; 12]);
+    t.extend_from_slice(&0f32.to_le_bytes());
+    t.push(0);
+    assert_eq!(
+        open(make(1, &t)),
+        Err(LinkError::Payload("goal.waypoint.max_speed_rad_s"))
+    );
+    // Heartbeat with a trailing byte.
+    assert_eq!(open(make(3, &[1, 2, 3, 4, 5])), Err(LinkError::Length(5)));
+    // Unknown kind.
+    assert_eq!(open(make(9, &[])), Err(LinkError::Kind(9)));
+}
+
+#[test]
+fn key_parsing() {
+    assert_eq!(
+        LinkKey::parse_hex(&format!("  {KEY_HEX}\n")).unwrap(),
+        key()
+    );
+    assert_eq!(LinkKey::parse_hex(&KEY_HEX.to_uppercase()).unwrap(), key());
+    assert_eq!(LinkKey::parse_hex("abcd"), Err(KeyError::Length(4)));
+    let mut bad = KEY_HEX.to_string();
+    bad.replace_range(5..6, "g");
+    assert_eq!(LinkKey::parse_hex(&bad), Err(KeyError::NotHex(5)));
+    assert_eq!(LinkKey::parse_hex(&"0".repeat(64)), Err(KeyError::AllZero));
+    assert_eq!(format!("{:?}", key()), "LinkKey(<redacted>)");
+}
+
+proptest::proptest! {
+    #[test]
+    fn open_never_panics_on_garbage(mut bytes in proptest::collection::vec(proptest::num::u8::ANY, 0..400)) {
+        let mut rx = LinkReceiver::new(&key(), AuthSuite::ChaCha20Poly1305, Direction::StationToGateway, LIMITS);
+        let _ = rx.open(&mut bytes, T0);
+    }
+
+    #[test]
+    fn telemetry_round_trip(q in proptest::array::uniform3(-10.0f32..10.0), faults in proptest::num::u32::ANY, seq_skip in 0u64..5) {
+        let mut tx = LinkSender::new(&key(), AuthSuite::HmacSha256, Direction::GatewayToStation, 3);
+        let mut rx = LinkReceiver::new(&key(), AuthSuite::HmacSha256, Direction::GatewayToStation, LIMITS);
+        let mut b = [0u8; MAX_PACKET_LEN];
+        for _ in 0..seq_skip {
+            tx.seal(&LinkMessage::Heartbeat { counter: 0 }, T0, &mut b).unwrap();
+        }
+        let t = Telemetry { mode: OperatingMode::Run, q_rad: q, qd_rad_s: q, u: [0.0; 3], engine_rpm: 1150.0, faults, counters: [0; 4], goal_id: 0, waypoint: 0 };
+        let n = tx.seal(&LinkMessage::Telemetry(t), T0, &mut b).unwrap();
+        let r = rx.open(&mut b[..n], T0).unwrap();
+        proptest::prop_assert_eq!(r.msg, LinkMessage::Telemetry(t));
+        proptest::prop_assert_eq!(r.seq, seq_skip + 1);
+    }
+}
