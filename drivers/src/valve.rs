@@ -53,7 +53,9 @@ pub enum ValveState {
 }
 
 impl ValveState {
-    const fn raw(self) -> u8 {
+    /// The 4-bit wire code.
+    #[must_use]
+    pub const fn raw(self) -> u8 {
         match self {
             Self::Block => 0,
             Self::Extend => 1,
@@ -100,7 +102,9 @@ pub enum FailSafeMode {
 }
 
 impl FailSafeMode {
-    const fn raw(self) -> u8 {
+    /// The 2-bit wire code.
+    #[must_use]
+    pub const fn raw(self) -> u8 {
         match self {
             Self::Block => 0,
             Self::Float => 1,
@@ -263,7 +267,9 @@ impl LimitStatus {
         }
     }
 
-    const fn raw(self) -> u8 {
+    /// The 3-bit wire code.
+    #[must_use]
+    pub const fn raw(self) -> u8 {
         match self {
             Self::NotLimited => 0,
             Self::OperatorLimited => 1,
