@@ -247,8 +247,12 @@ impl Reader<'_> {
     }
 }
 
-/// Writes the body of `msg` into `out`; returns its length.
-pub(crate) fn write_body(msg: &LinkMessage, out: &mut [u8]) -> Result<usize, LinkError> {
+/// Writes the body of `msg` into `out`; returns its length. [`crate::link::LinkSender::seal`]
+/// calls it; it is public for tests and fuzzing.
+///
+/// # Errors
+/// [`LinkError::BufferTooSmall`].
+pub fn write_body(msg: &LinkMessage, out: &mut [u8]) -> Result<usize, LinkError> {
     let mut w = Writer { buf: out, pos: 0 };
     match msg {
         LinkMessage::Goal(Goal::Joints { goal_id, q_rad }) => {
@@ -285,8 +289,12 @@ pub(crate) fn write_body(msg: &LinkMessage, out: &mut [u8]) -> Result<usize, Lin
     Ok(w.pos)
 }
 
-/// Parses a body of message `kind`. The body must be consumed exactly.
-pub(crate) fn read_body(kind: u8, body: &[u8]) -> Result<LinkMessage, LinkError> {
+/// Parses a body of message `kind`; the body must be consumed exactly. Only ever applied to
+/// authenticated bytes by [`crate::link::LinkReceiver::open`]; public for tests and fuzzing.
+///
+/// # Errors
+/// [`LinkError::Kind`], [`LinkError::Length`], [`LinkError::Payload`].
+pub fn read_body(kind: u8, body: &[u8]) -> Result<LinkMessage, LinkError> {
     let mut r = Reader { buf: body, pos: 0 };
     let msg = match kind {
         1 => {
