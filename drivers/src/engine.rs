@@ -228,24 +228,35 @@ impl Tsc1Monitor {
     /// Decoding errors of [`Tsc1::decode`], or [`DecodeError::CounterRepeated`].
     pub fn check(&mut self, frame: &CanFrame) -> Result<Tsc1Checked, DecodeError> {
         let (destination, tsc1) = Tsc1::decode(frame)?;
-        let missed = match self.last {
-            Some(prev) if prev == tsc1.counter => {
-                self.repeats = self.repeats.saturating_add(1);
-                return Err(DecodeError::CounterRepeated {
-                    counter: tsc1.counter,
-                    repeats: self.repeats,
-                });
-            }
-            Some(prev) => (tsc1.counter.wrapping_sub(prev).wrapping_sub(1)) & 7,
-            None => 0,
-        };
-        self.repeats = 0;
-        self.last = Some(tsc1.counter);
+        let missed = self.observe(&tsc1)?;
         Ok(Tsc1Checked {
             destination,
             tsc1,
             missed,
         })
+    }
+
+    /// Checks the counter of an already decoded TSC1 (e.g. from [`crate::BusMap::classify`],
+    /// which has verified the checksum). Returns the number of frames missed.
+    ///
+    /// # Errors
+    /// [`DecodeError::CounterRepeated`].
+    pub fn observe(&mut self, tsc1: &Tsc1) -> Result<u8, DecodeError> {
+        let counter = tsc1.counter & 7;
+        let missed = match self.last {
+            Some(prev) if prev == counter => {
+                self.repeats = self.repeats.saturating_add(1);
+                return Err(DecodeError::CounterRepeated {
+                    counter,
+                    repeats: self.repeats,
+                });
+            }
+            Some(prev) => (counter.wrapping_sub(prev).wrapping_sub(1)) & 7,
+            None => 0,
+        };
+        self.repeats = 0;
+        self.last = Some(counter);
+        Ok(missed)
     }
 
     /// Forgets the last counter (after a command timeout).

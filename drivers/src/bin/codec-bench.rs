@@ -1,1 +1,242 @@
-fn main() {}
+//! Codec throughput: one JSON line per message type with decode and encode time per operation.
+//!
+//! `cargo run --release -p drivers --bin codec-bench -- --json [--iters N]`
+//!
+//! Each figure is the median of 7 timed runs of N operations over a ring of 256 varied inputs
+//! (so nothing folds to a constant); `std::hint::black_box` keeps results alive.
+
+use std::hint::black_box;
+use std::time::Instant;
+
+use drivers::encoder::{EncoderFrame, EncoderStatus};
+use drivers::engine::{Eec1, Tsc1};
+use drivers::inclinometer::{self, InclinometerKind, SlopeReading};
+use drivers::link::{
+    AuthSuite, Direction, LinkKey, LinkMessage, LinkReceiver, LinkSender, MAX_PACKET_LEN,
+    OperatingMode, ReceiverLimits, Telemetry,
+};
+use drivers::payload::PayloadCommand;
+use drivers::tunnel;
+use drivers::valve::{EstimatedFlow, FailSafeMode, ValveCommand};
+use drivers::{BusConfig, BusMap, CanFrame, Inclinometer, Joint};
+
+const RING: usize = 256;
+const RUNS: usize = 7;
+
+/// Median ns per op of `f` called `iters` times (f gets the iteration index).
+fn time(iters: usize, mut f: impl FnMut(usize) -> usize) -> f64 {
+    let mut samples = [0f64; RUNS];
+    let mut sink = 0usize;
+    for s in &mut samples {
+        let t = Instant::now();
+        for i in 0..iters {
+            sink = sink.wrapping_add(f(i));
+        }
+        *s = t.elapsed().as_nanos() as f64 / iters as f64;
+    }
+    black_box(sink);
+    samples.sort_by(f64::total_cmp);
+    samples[RUNS / 2]
+}
+
+fn line(json: bool, name: &str, unit: &str, decode_ns: f64, encode_ns: f64, iters: usize) {
+    if json {
+        println!(
+            "{{\"bench\":\"codec\",\"message\":\"{name}\",\"unit\":\"{unit}\",\"decode_ns\":{decode_ns:.1},\"encode_ns\":{encode_ns:.1},\"decode_per_s\":{:.0},\"encode_per_s\":{:.0},\"iters\":{iters},\"runs\":{RUNS}}}",
+            1e9 / decode_ns,
+            1e9 / encode_ns
+        );
+    } else {
+        println!("{name:<16} decode {decode_ns:>8.1} ns/{unit}  encode {encode_ns:>8.1} ns/{unit}");
+    }
+}
+
+fn frames_of(f: impl Fn(usize) -> CanFrame) -> Vec<CanFrame> {
+    (0..RING).map(f).collect()
+}
+
+fn main() {
+    let args: Vec<String> = std::env::args().collect();
+    let json = args.iter().any(|a| a == "--json");
+    let iters = args
+        .iter()
+        .position(|a| a == "--iters")
+        .and_then(|i| args.get(i + 1))
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(200_000usize);
+
+    let mut ssi_cfg = BusConfig::default();
+    ssi_cfg.boom_inclinometer.message = InclinometerKind::Ssi;
+    let map = BusMap::new(BusConfig::default()).expect("default bus config is valid");
+    let ssi_map = BusMap::new(ssi_cfg).expect("valid");
+    let x = |i: usize| i as f64 / RING as f64;
+    let readings: Vec<SlopeReading> = (0..RING)
+        .map(|i| SlopeReading::new(x(i) - 0.5, 0.5 - x(i), 10.0))
+        .collect();
+
+    // Slope sensors.
+    for (name, m, kind) in [
+        ("ssi", &ssi_map, InclinometerKind::Ssi),
+        ("ssi2", &map, InclinometerKind::Ssi2),
+    ] {
+        let fr = frames_of(|i| m.encode_slope(Inclinometer::Boom, &readings[i]));
+        let d = time(iters, |i| {
+            inclinometer::decode(kind, &fr[i % RING])
+                .map_or(0, |r| r.latency_ms.value().is_some() as usize)
+        });
+        let e = time(iters, |i| {
+            m.encode_slope(Inclinometer::Boom, &readings[i % RING])
+                .data_padded()[0] as usize
+        });
+        line(json, name, "frame", d, e, iters);
+    }
+    // Swing encoder (decode includes the conversion to joint units).
+    let cfg = map.config().swing_encoder;
+    let fr = frames_of(|i| map.encode_swing(x(i) * 30.0, x(i), EncoderStatus::Ok));
+    let d = time(iters, |i| {
+        EncoderFrame::decode(&fr[i % RING], cfg.pgn)
+            .map_or(0, |r| cfg.reading(&r).angle_rad.to_bits() as usize)
+    });
+    let e = time(iters, |i| {
+        map.encode_swing(x(i % RING) * 30.0, 0.1, EncoderStatus::Ok)
+            .data_padded()[0] as usize
+    });
+    line(json, "swing_encoder", "frame", d, e, iters);
+    // Valve command from u, and estimated flow.
+    let fr = frames_of(|i| map.encode_u(Joint::Boom, 2.0 * x(i) - 1.0));
+    let d = time(iters, |i| {
+        ValveCommand::decode(&fr[i % RING])
+            .map_or(0, |(s, c)| s as usize + c.to_u().to_bits() as usize)
+    });
+    let e = time(iters, |i| {
+        map.encode_u(Joint::Boom, 2.0 * x(i % RING) - 1.0)
+            .data_padded()[0] as usize
+    });
+    line(json, "valve_command", "frame", d, e, iters);
+    let flows: Vec<EstimatedFlow> = (0..RING)
+        .map(|i| EstimatedFlow::from_u(2.0 * x(i) - 1.0, FailSafeMode::Block))
+        .collect();
+    let fr = frames_of(|i| map.encode_estimated_flow(Joint::Arm, &flows[i]));
+    let d = time(iters, |i| {
+        EstimatedFlow::decode(&fr[i % RING])
+            .map_or(0, |(s, f)| s as usize + f.to_u().to_bits() as usize)
+    });
+    let e = time(iters, |i| {
+        map.encode_estimated_flow(Joint::Arm, &flows[i % RING])
+            .data_padded()[0] as usize
+    });
+    line(json, "estimated_flow", "frame", d, e, iters);
+    // Engine.
+    let fr = frames_of(|i| map.encode_speed_request(1150.0 + 600.0 * x(i), (i % 8) as u8));
+    let d = time(iters, |i| {
+        Tsc1::decode(&fr[i % RING]).map_or(0, |(_, t)| t.counter as usize)
+    });
+    let e = time(iters, |i| {
+        map.encode_speed_request(1150.0 + 600.0 * x(i % RING), (i % 8) as u8)
+            .data_padded()[7] as usize
+    });
+    line(json, "tsc1", "frame", d, e, iters);
+    let fr = frames_of(|i| map.encode_eec1(&Eec1::speed(800.0 + 1000.0 * x(i))));
+    let d = time(iters, |i| {
+        Eec1::decode(&fr[i % RING]).map_or(0, |e| e.engine_speed_rpm.value().is_some() as usize)
+    });
+    let e = time(iters, |i| {
+        map.encode_eec1(&Eec1::speed(800.0 + 1000.0 * x(i % RING)))
+            .data_padded()[3] as usize
+    });
+    line(json, "eec1", "frame", d, e, iters);
+    let pgn = map.config().payload.pgn;
+    let fr = frames_of(|i| {
+        map.encode_payload(&PayloadCommand::Attach {
+            mass_kg: i as u16 * 10,
+            ramp_ms: 300,
+        })
+    });
+    let d = time(iters, |i| {
+        PayloadCommand::decode(&fr[i % RING], pgn).map_or(0, |_| 1)
+    });
+    let e = time(iters, |i| {
+        map.encode_payload(&PayloadCommand::Attach {
+            mass_kg: i as u16,
+            ramp_ms: 300,
+        })
+        .data_padded()[1] as usize
+    });
+    line(json, "payload", "frame", d, e, iters);
+    // The dispatcher over a mixed bus (every message kind of one 10 ms cycle).
+    let mut mixed = Vec::new();
+    for i in 0..RING / 8 {
+        mixed.push(map.encode_slope(Inclinometer::Boom, &readings[i]));
+        mixed.push(map.encode_slope(Inclinometer::Arm, &readings[i]));
+        mixed.push(map.encode_swing(x(i), 0.0, EncoderStatus::Ok));
+        mixed.push(map.encode_u(Joint::Swing, x(i)));
+        mixed.push(map.encode_estimated_flow(Joint::Boom, &flows[i]));
+        mixed.push(map.encode_speed_request(1450.0, (i % 8) as u8));
+        mixed.push(map.encode_eec1(&Eec1::speed(1450.0)));
+        mixed.push(CanFrame::new_extended(0x18FE_F100 | i as u32, &[0; 8]).expect("valid id"));
+    }
+    let d = time(iters, |i| {
+        map.classify(&mixed[i % mixed.len()]).map_or(0, |_| 1)
+    });
+    let e = time(iters, |i| {
+        map.safe_state((i % 8) as u8)[0].data_padded()[2] as usize
+    }) / 4.0;
+    line(json, "busmap_mixed", "frame", d, e, iters);
+    // Tunnel: full cannelloni datagrams of 112 frames.
+    let full: Vec<CanFrame> = (0..112).map(|i| mixed[i % mixed.len()]).collect();
+    let mut buf = [0u8; tunnel::UDP_PAYLOAD_SIZE];
+    let n = tunnel::encode(0, &full, &mut buf).expect("fits");
+    let dgram = buf[..n].to_vec();
+    let mut out = [CanFrame::new_standard(0, &[]).expect("valid"); 112];
+    let titers = (iters / 50).max(100);
+    let d = time(titers, |_| {
+        tunnel::decode_into(&dgram, &mut out).map_or(0, |s| s.decoded)
+    }) / 112.0;
+    let e = time(titers, |i| {
+        tunnel::encode(i as u8, &full, &mut buf).unwrap_or(0)
+    }) / 112.0;
+    line(json, "tunnel_112", "frame", d, e, titers);
+    // Supervisory link: telemetry packets.
+    let key = LinkKey::from_bytes([0x5A; 32]);
+    let limits = ReceiverLimits {
+        max_age_ns: u64::MAX,
+        max_future_ns: u64::MAX,
+    };
+    let tel = LinkMessage::Telemetry(Telemetry {
+        mode: OperatingMode::Run,
+        q_rad: [0.1, 0.2, -1.0],
+        qd_rad_s: [0.0; 3],
+        u: [0.1, -0.2, 0.3],
+        engine_rpm: 1450.0,
+        faults: 0,
+        counters: [1, 2, 3, 4],
+        goal_id: 7,
+        waypoint: 1,
+    });
+    let liters = (iters / 20).max(100);
+    for (name, suite) in [
+        ("link_chacha20poly1305", AuthSuite::ChaCha20Poly1305),
+        ("link_hmac_sha256", AuthSuite::HmacSha256),
+    ] {
+        let mut tx = LinkSender::new(&key, suite, Direction::GatewayToStation, 1);
+        let mut rx = LinkReceiver::new(&key, suite, Direction::GatewayToStation, limits);
+        // Pre-seal packets so decode times opening only; each is opened once (replay window).
+        let total = liters * RUNS;
+        let mut pkts = vec![[0u8; MAX_PACKET_LEN]; total];
+        let mut lens = vec![0usize; total];
+        for (p, l) in pkts.iter_mut().zip(&mut lens) {
+            *l = tx.seal(&tel, 1, p).expect("fits");
+        }
+        let mut k = 0;
+        let d = time(liters, |_| {
+            let r = rx
+                .open(&mut pkts[k][..lens[k]], 1)
+                .map_or(0, |r| r.seq as usize);
+            k += 1;
+            r
+        });
+        let mut p = [0u8; MAX_PACKET_LEN];
+        let e = time(liters, |_| tx.seal(&tel, 1, &mut p).unwrap_or(0));
+        line(json, name, "packet", d, e, liters);
+    }
+}
