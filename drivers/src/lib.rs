@@ -23,6 +23,25 @@
 //! Joint order `[swing, boom, arm]`, angles in rad, `u > 0` extends (docs/contracts.md).
 //! J1939 byte numbers in comments are 1-based as the standard writes them; payloads are
 //! little-endian. The tunnel is big-endian, as cannelloni is.
+//!
+//! # Example
+//! ```
+//! use drivers::{BusConfig, BusMap, BusMessage, Joint};
+//!
+//! let map = BusMap::new(BusConfig::default())?;
+//! // Gateway side: u = +0.5 on the boom is Auxiliary Valve 1 Command, extend at 50 %.
+//! let frame = map.encode_u(Joint::Boom, 0.5);
+//! assert_eq!(frame.id(), 0x0CFE_3127);
+//! // Plant side: the same dispatcher turns it back into a typed command.
+//! match map.classify(&frame)? {
+//!     BusMessage::ValveCommand { joint, command } => {
+//!         assert_eq!(joint, Joint::Boom);
+//!         assert!((command.to_u() - 0.5).abs() < 1e-6);
+//!     }
+//!     other => panic!("unexpected {other:?}"),
+//! }
+//! # Ok::<(), drivers::Error>(())
+//! ```
 #![deny(missing_docs)]
 
 pub mod busmap;

@@ -2,10 +2,10 @@
 //!
 //! | kind | body | bytes |
 //! |------|------|-------|
-//! | 1 goal | goal_id u32, form u8 (0 joints, 1 task), n u8, then joints: q[3] f32, or task: n × (q[3] f32, max_speed f32, marker u8) | 6 + 12, or 6 + 17 n (n = 1..=16) |
+//! | 1 goal | goal_id u32, form u8 (0 joints, 1 task), n u8, then joints: `q[3]` f32, or task: n × (`q[3]` f32, max_speed f32, marker u8) | 6 + 12, or 6 + 17 n (n = 1..=16) |
 //! | 2 mode request | mode u8 (0 idle, 1 run, 2 collect, 3 reset, 4 stop) | 1 |
 //! | 3 heartbeat | counter u32 | 4 |
-//! | 4 telemetry | mode u8, q[3], q̇[3], u[3], engine_rpm f32, faults u32, counters[4] u32, goal_id u32, waypoint u8 | 66 |
+//! | 4 telemetry | mode u8, `q[3]`, `q̇[3]`, `u[3]`, engine_rpm f32, faults u32, `counters[4]` u32, goal_id u32, waypoint u8 | 66 |
 
 use crate::error::LinkError;
 
