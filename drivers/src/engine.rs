@@ -498,7 +498,43 @@ mod tests {
         );
     }
 
+    #[test]
+    fn observe_matches_check_on_pre_decoded_messages() {
+        let mut m = Tsc1Monitor::new();
+        assert_eq!(m.observe(&Tsc1::speed(1000.0, 0, 6)), Ok(0));
+        assert_eq!(m.observe(&Tsc1::speed(1000.0, 0, 7)), Ok(0));
+        assert_eq!(m.observe(&Tsc1::speed(1000.0, 0, 0)), Ok(0));
+        assert_eq!(
+            m.observe(&Tsc1::speed(1000.0, 0, 0)),
+            Err(DecodeError::CounterRepeated {
+                counter: 0,
+                repeats: 1
+            })
+        );
+        m.reset();
+        assert_eq!(m.observe(&Tsc1::speed(1000.0, 0, 0)), Ok(0));
+    }
+
     proptest::proptest! {
+        #[test]
+        fn eec1_round_trip(rpm in 0.0f64..8031.875, torque in -125.0f64..125.0, sa in 0u8..=255, mode in 0u8..16) {
+            let e = Eec1 {
+                torque_mode: mode,
+                driver_demand_torque_percent: Param::Valid(torque.round()),
+                actual_torque_percent: Param::NotAvailable,
+                engine_speed_rpm: Param::Valid(rpm),
+                controlling_source: sa,
+                starter_mode: 15 - mode,
+                demand_torque_percent: Param::Error,
+            };
+            let d = Eec1::decode(&e.encode(Tx { priority: 3, source: 0 })).unwrap();
+            proptest::prop_assert!((d.engine_speed_rpm.value().unwrap() - rpm).abs() <= 0.0625);
+            proptest::prop_assert_eq!(d.driver_demand_torque_percent, e.driver_demand_torque_percent);
+            proptest::prop_assert_eq!((d.torque_mode, d.starter_mode, d.controlling_source), (mode, 15 - mode, sa));
+            proptest::prop_assert_eq!(d.actual_torque_percent, Param::NotAvailable);
+            proptest::prop_assert_eq!(d.demand_torque_percent, Param::Error);
+        }
+
         #[test]
         fn tsc1_round_trip(rpm in 0.0f64..8031.875, counter in 0u8..8, prio in 0u8..4, sa in 0u8..=255, da in 0u8..=255) {
             let tx = Tx { priority: 3, source: sa };

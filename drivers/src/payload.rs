@@ -135,4 +135,12 @@ mod tests {
             .unwrap();
         assert!(PayloadCommand::decode(&na, PGN_PAYLOAD_DEFAULT).is_err());
     }
+
+    proptest::proptest! {
+        #[test]
+        fn round_trip(mass in 0u16..=MAX_MASS_KG, ramp in proptest::num::u16::ANY, attach in proptest::bool::ANY, pgn in 0xFF00u32..=0xFFFF) {
+            let c = if attach { PayloadCommand::Attach { mass_kg: mass, ramp_ms: ramp } } else { PayloadCommand::Release { ramp_ms: ramp } };
+            proptest::prop_assert_eq!(PayloadCommand::decode(&c.encode(pgn, GW), pgn), Ok(c));
+        }
+    }
 }
