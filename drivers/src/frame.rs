@@ -21,7 +21,22 @@ pub struct CanFrame {
     data: [u8; 8],
 }
 
+impl Default for CanFrame {
+    /// [`CanFrame::EMPTY`], for pre-sized frame buffers.
+    fn default() -> Self {
+        Self::EMPTY
+    }
+}
+
 impl CanFrame {
+    /// 11-bit id 0, no data: a placeholder for fixed-size frame buffers.
+    pub const EMPTY: Self = Self {
+        id: 0,
+        extended: false,
+        len: 0,
+        data: [0; 8],
+    };
+
     /// Builds a frame with a 29-bit identifier.
     ///
     /// # Errors
