@@ -3,3 +3,13 @@
 //!
 //! Pure computation: no I/O in the hot path, no allocation per tick after construction.
 #![deny(missing_docs)]
+
+pub mod align;
+pub mod error;
+pub mod kernels;
+pub mod model;
+#[cfg(test)]
+mod reference;
+pub mod rng;
+
+pub use error::{Error, StepError};

@@ -1,0 +1,290 @@
+//! ISA-generic kernel bodies. They are `#[inline(always)]` and only ever instantiated inside
+//! the `#[target_feature]` entry points of `kernels/mod.rs`, which is what turns the [`Simd`]
+//! calls into single instructions. Raw pointers keep bounds checks out of the inner loops; the
+//! safe wrappers in `mod.rs` check every extent once per call.
+#![allow(clippy::needless_range_loop, clippy::too_many_arguments)]
+
+use super::simd::Simd;
+
+/// One `MR x (NR * LANES)` register tile of `C += alpha * L * R`.
+///
+/// # Safety
+/// `l` must be readable at `i * lrs + kk * lcs` for `i < MR`, `kk < k`; `r` at
+/// `kk * ldr + q * LANES + lane` for `kk < k`, `q < NR`; `c` readable and writable at
+/// `i * ldc + q * LANES + lane`.
+#[inline(always)]
+unsafe fn tile<S: Simd, const MR: usize, const NR: usize>(
+    k: usize,
+    alpha: S::V,
+    l: *const f32,
+    lrs: usize,
+    lcs: usize,
+    r: *const f32,
+    ldr: usize,
+    c: *mut f32,
+    ldc: usize,
+) {
+    // SAFETY: extents are the caller's contract (see above).
+    unsafe {
+        let mut acc = [[S::zero(); NR]; MR];
+        let mut lp = l;
+        let mut rp = r;
+        for _ in 0..k {
+            let mut lv = [S::zero(); MR];
+            for i in 0..MR {
+                lv[i] = S::splat(*lp.add(i * lrs));
+            }
+            for q in 0..NR {
+                let rv = S::load(rp.add(q * S::LANES));
+                for i in 0..MR {
+                    acc[i][q] = S::fma(lv[i], rv, acc[i][q]);
+                }
+            }
+            lp = lp.add(lcs);
+            rp = rp.add(ldr);
+        }
+        // Scaling once at the end keeps the inner loop a pure broadcast-FMA stream.
+        for i in 0..MR {
+            for q in 0..NR {
+                let p = c.add(i * ldc + q * S::LANES);
+                S::store(p, S::fma(alpha, acc[i][q], S::load(p)));
+            }
+        }
+    }
+}
+
+/// `C[m x n] += alpha * L[m x k] * R[k x n]` with `L(i, kk) = l[i * lrs + kk * lcs]`,
+/// row-major `R` (stride `ldr`) and `C` (stride `ldc`), tiled `MR x NR` registers.
+///
+/// # Safety
+/// `n` is a multiple of `S::LANES` and every addressed element exists.
+#[inline(always)]
+pub(crate) unsafe fn gemm<S: Simd, const MR: usize, const NR: usize>(
+    m: usize,
+    n: usize,
+    k: usize,
+    alpha: f32,
+    l: *const f32,
+    lrs: usize,
+    lcs: usize,
+    r: *const f32,
+    ldr: usize,
+    c: *mut f32,
+    ldc: usize,
+) {
+    // SAFETY: every tile below addresses a sub-rectangle of the caller's extents.
+    unsafe {
+        let nv = n / S::LANES;
+        let av = S::splat(alpha);
+        let mut i = 0;
+        while i + MR <= m {
+            let lrow = l.add(i * lrs);
+            let crow = c.add(i * ldc);
+            let mut q = 0;
+            while q + NR <= nv {
+                let col = q * S::LANES;
+                tile::<S, MR, NR>(k, av, lrow, lrs, lcs, r.add(col), ldr, crow.add(col), ldc);
+                q += NR;
+            }
+            while q < nv {
+                let col = q * S::LANES;
+                tile::<S, MR, 1>(k, av, lrow, lrs, lcs, r.add(col), ldr, crow.add(col), ldc);
+                q += 1;
+            }
+            i += MR;
+        }
+        while i < m {
+            let lrow = l.add(i * lrs);
+            let crow = c.add(i * ldc);
+            let mut q = 0;
+            while q + NR <= nv {
+                let col = q * S::LANES;
+                tile::<S, 1, NR>(k, av, lrow, lrs, lcs, r.add(col), ldr, crow.add(col), ldc);
+                q += NR;
+            }
+            while q < nv {
+                let col = q * S::LANES;
+                tile::<S, 1, 1>(k, av, lrow, lrs, lcs, r.add(col), ldr, crow.add(col), ldc);
+                q += 1;
+            }
+            i += 1;
+        }
+    }
+}
+
+/// `y[0..n] += sum_t val[t] * R[idx[t], 0..n]`: a vector-matrix product over the non-zero
+/// entries of a ReLU activation only.
+///
+/// # Safety
+/// `n` is a multiple of `S::LANES`; `idx`, `val` hold `nnz` entries; every row `idx[t]` of `R`
+/// holds `n` readable floats at `idx[t] * ldr`; `y` holds `n` floats.
+#[inline(always)]
+pub(crate) unsafe fn spmv<S: Simd, const NR: usize>(
+    nnz: usize,
+    idx: *const u32,
+    val: *const f32,
+    r: *const f32,
+    ldr: usize,
+    n: usize,
+    y: *mut f32,
+) {
+    // SAFETY: the caller's contract above.
+    unsafe {
+        let nv = n / S::LANES;
+        let mut q = 0;
+        while q < nv {
+            let w = if q + NR <= nv { NR } else { 1 };
+            let col = q * S::LANES;
+            if w == NR {
+                let mut acc = [S::zero(); NR];
+                for v in 0..NR {
+                    acc[v] = S::load(y.add(col + v * S::LANES));
+                }
+                for t in 0..nnz {
+                    let lv = S::splat(*val.add(t));
+                    let rp = r.add(*idx.add(t) as usize * ldr + col);
+                    for v in 0..NR {
+                        acc[v] = S::fma(lv, S::load(rp.add(v * S::LANES)), acc[v]);
+                    }
+                }
+                for v in 0..NR {
+                    S::store(y.add(col + v * S::LANES), acc[v]);
+                }
+            } else {
+                let mut acc = S::load(y.add(col));
+                for t in 0..nnz {
+                    let lv = S::splat(*val.add(t));
+                    let rp = r.add(*idx.add(t) as usize * ldr + col);
+                    acc = S::fma(lv, S::load(rp), acc);
+                }
+                S::store(y.add(col), acc);
+            }
+            q += w;
+        }
+    }
+}
+
+/// `y[o] += sum_c A[o * lda + c] * x[c]` for `o < m`, `c < k`: row dot products, four rows at
+/// a time so each load of `x` feeds four FMAs.
+///
+/// # Safety
+/// `k` is a multiple of `S::LANES`; all addressed elements exist.
+#[inline(always)]
+pub(crate) unsafe fn dot_rows<S: Simd>(
+    m: usize,
+    k: usize,
+    a: *const f32,
+    lda: usize,
+    x: *const f32,
+    y: *mut f32,
+) {
+    // SAFETY: the caller's contract above.
+    unsafe {
+        let mut o = 0;
+        while o + 4 <= m {
+            let mut acc = [S::zero(); 4];
+            let mut c = 0;
+            while c < k {
+                let xv = S::load(x.add(c));
+                for r in 0..4 {
+                    acc[r] = S::fma(S::load(a.add((o + r) * lda + c)), xv, acc[r]);
+                }
+                c += S::LANES;
+            }
+            for r in 0..4 {
+                *y.add(o + r) += S::hsum(acc[r]);
+            }
+            o += 4;
+        }
+        while o < m {
+            let mut acc = S::zero();
+            let mut c = 0;
+            while c < k {
+                acc = S::fma(S::load(a.add(o * lda + c)), S::load(x.add(c)), acc);
+                c += S::LANES;
+            }
+            *y.add(o) += S::hsum(acc);
+            o += 1;
+        }
+    }
+}
+
+const LOG2E: f32 = core::f32::consts::LOG2_E;
+// Cody-Waite split of ln 2 (Cephes expf).
+const LN2_HI: f32 = 0.693_359_4;
+const LN2_LO: f32 = -2.121_944_4e-4;
+
+/// `exp(x)` to about 2 ulp on the clamped range; branch-free so loops over it vectorise.
+/// NaN in, NaN out.
+#[inline(always)]
+pub(crate) fn exp(x: f32) -> f32 {
+    let x = x.clamp(-87.0, 88.0);
+    let n = (x * LOG2E + 0.5).floor();
+    let r = x - n * LN2_HI - n * LN2_LO;
+    let p = 1.987_569_1e-4_f32;
+    let p = p * r + 1.398_199_9e-3;
+    let p = p * r + 8.333_452e-3;
+    let p = p * r + 4.166_579_6e-2;
+    let p = p * r + 1.666_666_5e-1;
+    let p = p * r + 5.000_000_1e-1;
+    let p = p * (r * r) + r + 1.0;
+    // 2^n from the integer sitting in the mantissa of n + 2^23 + 127 (valid for |n| <= 127,
+    // which the clamp guarantees); avoids a float-to-int conversion.
+    let two_n = f32::from_bits((n + 8_388_735.0).to_bits().wrapping_shl(23));
+    p * two_n
+}
+
+/// Logistic function.
+#[inline(always)]
+pub(crate) fn sigmoid(x: f32) -> f32 {
+    1.0 / (1.0 + exp(-x))
+}
+
+/// Hyperbolic tangent via `2 sigmoid(2x) - 1` (absolute error below 1e-7).
+#[inline(always)]
+pub(crate) fn tanh(x: f32) -> f32 {
+    2.0 / (1.0 + exp(-2.0 * x)) - 1.0
+}
+
+/// One LSTM cell update from pre-activations `gates = [i | f | g | o]` (each `c.len()` long):
+/// `c = sigmoid(f) c + sigmoid(i) tanh(g)`, `h = sigmoid(o) tanh(c)`.
+#[inline(always)]
+pub(crate) fn lstm_cell(gates: &[f32], c: &mut [f32], h: &mut [f32]) {
+    let jp = c.len();
+    let h = &mut h[..jp];
+    let gi = &gates[..jp];
+    let gf = &gates[jp..2 * jp];
+    let gg = &gates[2 * jp..3 * jp];
+    let go = &gates[3 * jp..4 * jp];
+    for u in 0..jp {
+        let cn = sigmoid(gf[u]) * c[u] + sigmoid(gi[u]) * tanh(gg[u]);
+        c[u] = cn;
+        h[u] = sigmoid(go[u]) * tanh(cn);
+    }
+}
+
+/// Writes `max(z, 0)` compacted: the indices and values of the positive (or NaN, so that a NaN
+/// is never silently dropped) entries of `z`. Returns their number.
+#[inline(always)]
+pub(crate) fn relu_compact(z: &[f32], idx: &mut [u32], val: &mut [f32]) -> usize {
+    let idx = &mut idx[..z.len()];
+    let val = &mut val[..z.len()];
+    let mut n = 0;
+    for (i, &v) in z.iter().enumerate() {
+        // Branch-free: always write, advance only on an active unit. n <= i < len.
+        idx[n.min(i)] = i as u32;
+        val[n.min(i)] = v;
+        n += usize::from(!(v <= 0.0));
+    }
+    n
+}
+
+/// In-place ReLU that keeps NaN.
+#[inline(always)]
+pub(crate) fn relu(z: &mut [f32]) {
+    for v in z.iter_mut() {
+        if *v <= 0.0 {
+            *v = 0.0;
+        }
+    }
+}
