@@ -770,8 +770,6 @@ pub struct SensorsConfig {
     pub boom_inclinometer: InclinometerConfig,
     /// Inclinometer on the arm.
     pub arm_inclinometer: InclinometerConfig,
-    /// Swing encoder zero: house angle at which the encoder reads 0 (deg).
-    pub swing_encoder_offset_deg: f64,
     /// White noise on the reported engine speed (rpm, 1 σ).
     pub engine_speed_noise_rpm: f64,
 }
@@ -782,13 +780,6 @@ impl SensorsConfig {
             .validate(&format!("{p}.boom_inclinometer"))?;
         self.arm_inclinometer
             .validate(&format!("{p}.arm_inclinometer"))?;
-        range(
-            p,
-            "swing_encoder_offset_deg",
-            self.swing_encoder_offset_deg,
-            -360.0,
-            360.0,
-        )?;
         range(
             p,
             "engine_speed_noise_rpm",
@@ -908,26 +899,30 @@ impl InitialConfig {
     }
 }
 
-/// The two tables this crate owns, read out of a whole machine TOML (other tables are left
-/// to their owners).
+/// The tables the simulated machine needs, read out of a whole machine TOML: its own
+/// `[plant]` and `[kinematics]`, and `[bus]` (owned and validated by `drivers`) for the
+/// virtual ECUs' addresses. Other tables are left to their owners.
 #[derive(Debug, Clone, Deserialize, PartialEq)]
 pub struct MachineTables {
     /// `[plant]`.
     pub plant: PlantConfig,
     /// `[kinematics]`.
     pub kinematics: crate::kinematics::KinematicsConfig,
+    /// `[bus]`.
+    pub bus: drivers::BusConfig,
 }
 
 impl MachineTables {
     /// Parses and validates `[plant]` and `[kinematics]` from the text of a machine TOML.
     ///
     /// # Errors
-    /// [`Error::Toml`] for syntax errors, unknown keys or wrong types inside the two tables;
-    /// [`Error::Config`] for values out of range.
+    /// [`Error::Toml`] for syntax errors, unknown keys or wrong types inside the three tables;
+    /// [`Error::Config`] for values out of range; [`Error::Bus`] for an invalid `[bus]`.
     pub fn from_toml_str(text: &str) -> Result<Self, Error> {
         let t: MachineTables = toml::from_str(text)?;
         t.plant.validate()?;
         t.kinematics.validate()?;
+        t.bus.validate().map_err(|e| Error::Bus(e.to_string()))?;
         Ok(t)
     }
 

@@ -11,6 +11,7 @@
 //! - [`kinematics`]: the `[kinematics]` table and forward kinematics (shared with the gateway).
 //! - [`physics`]: [`Physics`], the pure `step(&mut self, inputs, dt)`.
 //! - [`energy`]: the energy account and the paper's efficiency metric E.
+//! - [`machine`]: [`SimulatedMachine`], the physics behind virtual ECUs on the bus.
 //! - `hydraulics`, `cylinder`, `mechanics`, `engine`: component models (internal).
 //!
 //! # Determinism
@@ -25,6 +26,7 @@ mod engine;
 pub mod error;
 mod hydraulics;
 pub mod kinematics;
+pub mod machine;
 mod mechanics;
 pub mod physics;
 
@@ -32,4 +34,5 @@ pub use config::{MachineTables, PlantConfig};
 pub use energy::EnergyAccount;
 pub use error::Error;
 pub use kinematics::{KinematicsConfig, Pose};
+pub use machine::{Counters, DropReason, FrameOutcome, SimulatedMachine};
 pub use physics::{Inputs, Outputs, Physics, Stats};

@@ -26,7 +26,6 @@ pub(crate) struct Bodies {
     l1: f64,
     l2: f64,
     foot_x: f64,
-    foot_z: f64,
     j_house: f64,
     g: f64,
 }
@@ -51,8 +50,6 @@ struct Link2 {
     lc: f64,
     delta: f64,
     i: f64,
-    /// COM in the arm frame.
-    c: [f64; 2],
 }
 
 impl Bodies {
@@ -68,7 +65,6 @@ impl Bodies {
             l1: k.boom_length_m,
             l2: k.arm_length_m,
             foot_x: k.boom_foot_x_m,
-            foot_z: k.boom_foot_z_m,
             j_house: b.house_inertia_kg_m2,
             g: gravity,
         }
@@ -91,7 +87,6 @@ impl Bodies {
             lc: (c[0] * c[0] + c[1] * c[1]).sqrt(),
             delta: c[1].atan2(c[0]),
             i,
-            c,
         }
     }
 
@@ -168,13 +163,7 @@ impl Bodies {
     #[cfg(test)]
     fn arm_com_height(&self, payload_kg: f64, q: &[f64; 3]) -> f64 {
         let l2 = self.link2(payload_kg);
-        let a = q[1] + q[2];
-        self.l1 * q[1].sin() + l2.c[0] * a.sin() + l2.c[1] * a.cos()
-    }
-
-    /// Foot pin height above ground (m).
-    pub(crate) fn foot_height(&self) -> f64 {
-        self.foot_z
+        self.l1 * q[1].sin() + l2.lc * (q[1] + q[2] + l2.delta).sin()
     }
 }
 
@@ -263,7 +252,6 @@ mod tests {
         let pin_z = 5.7 * (0.2f64).sin() + 2.9 * (0.2f64 - 1.3).sin();
         assert!((dz - 1500.0 * 9.81 * pin_z).abs() < 1e-6 * dz.abs().max(1.0));
         assert!(b.arm_com_height(1500.0, &q) < b.arm_com_height(0.0, &q));
-        assert_eq!(b.foot_height(), 1.9);
     }
 
     #[test]

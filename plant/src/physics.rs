@@ -194,18 +194,32 @@ struct Eval {
     q_l: f64,
 }
 
-/// Payload ramp state.
+/// Payload ramp state: linear from `from` to `to` over `ramp` seconds (the payload message's
+/// documented semantics), so the grapple never sees a step force.
 #[derive(Debug, Clone, Copy)]
 struct Payload {
     from: f64,
     to: f64,
     elapsed: f64,
+    ramp: f64,
 }
 
 impl Payload {
-    fn mass(&self, ramp: f64) -> f64 {
-        let (s, _) = smoothstep(self.elapsed / ramp);
-        self.from + (self.to - self.from) * s
+    fn held(kg: f64) -> Self {
+        Self {
+            from: kg,
+            to: kg,
+            elapsed: 0.0,
+            ramp: 0.0,
+        }
+    }
+
+    fn mass(&self) -> f64 {
+        if self.elapsed >= self.ramp {
+            self.to
+        } else {
+            self.from + (self.to - self.from) * (self.elapsed / self.ramp)
+        }
     }
 }
 
@@ -342,11 +356,7 @@ impl Physics {
             spool: [0.0; 3],
             disp: params.d_min,
             engine,
-            payload: Payload {
-                from: i.payload_kg,
-                to: i.payload_kg,
-                elapsed: 0.0,
-            },
+            payload: Payload::held(i.payload_kg),
             brake: true,
             neutral_s: 0.0,
             energy: EnergyAccount::default(),
@@ -380,11 +390,7 @@ impl Physics {
         self.q = q;
         self.qd = [0.0; 3];
         self.qdd = [0.0; 3];
-        self.payload = Payload {
-            from: payload,
-            to: payload,
-            elapsed: 0.0,
-        };
+        self.payload = Payload::held(payload);
         let d = self.p.bodies.dynamics(payload, &self.q, &self.qd);
         let pt = self.p.p_tank;
         for j in [BOOM, ARM] {
@@ -409,19 +415,30 @@ impl Physics {
     }
 
     /// Attaches (`kg > 0`) or releases (`kg = 0`) the payload at the grapple pin, ramped over
-    /// `plant.bodies.payload_ramp_s` from the current mass. Clamped to
-    /// `0 … max_payload_kg`; a non-finite value releases.
+    /// `plant.bodies.payload_ramp_s` from the current mass. Clamped to `0 … max_payload_kg`;
+    /// a non-finite value releases.
     pub fn set_payload(&mut self, kg: f64) {
+        self.set_payload_ramped(kg, self.p.payload_ramp);
+    }
+
+    /// As [`Physics::set_payload`] with an explicit ramp time (s; the payload message carries
+    /// one). A ramp shorter than one step, or non-finite, is one step long.
+    pub fn set_payload_ramped(&mut self, kg: f64, ramp_s: f64) {
         let target = if kg.is_finite() {
             kg.clamp(0.0, self.p.max_payload)
         } else {
             0.0
         };
-        let now = self.payload.mass(self.p.payload_ramp);
+        let ramp = if ramp_s.is_finite() {
+            ramp_s.clamp(self.p.dt, 60.0)
+        } else {
+            self.p.dt
+        };
         self.payload = Payload {
-            from: now,
+            from: self.payload.mass(),
             to: target,
             elapsed: 0.0,
+            ramp,
         };
     }
 
@@ -482,7 +499,7 @@ impl Physics {
     /// boom foot pin.
     #[must_use]
     pub fn mechanical_energy(&self) -> f64 {
-        let m = self.payload.mass(self.p.payload_ramp);
+        let m = self.payload.mass();
         self.p.bodies.kinetic_energy(m, &self.q, &self.qd)
             + self.p.bodies.potential_energy(m, &self.q)
     }
@@ -567,7 +584,7 @@ impl Physics {
         let mut pr = self.pr;
         let mut ps = self.ps.max(p.p_tank);
         let mut ev = [Eval::default(); 3];
-        let mut node = (0.0, 0.0, 0.0, 0.0); // (Q_pump, Q_relief, Q_unloading, residual)
+        let mut node; // (Q_pump, Q_relief, Q_unloading, residual)
         let mut iterations = 0;
         let mut converged = false;
         // Bracket of the pump pressure: below `lo` the node takes in more than it gives
@@ -669,10 +686,10 @@ impl Physics {
                 self.stats.cavitation_clamps += 1;
             }
         }
-        let (q_pump, q_rv, q_unl, _) = node;
+        let (q_pump, q_rv, q_unl, _): (f64, f64, f64, f64) = node;
 
         // 3. Mechanics with the new pressures.
-        let payload = self.payload.mass(p.payload_ramp);
+        let payload = self.payload.mass();
         let dynm = p.bodies.dynamics(payload, &self.q, &self.qd);
         let mut tau_hyd = [0.0; 3];
         for k in 0..3 {
@@ -780,8 +797,8 @@ impl Physics {
         self.qd = v_new;
         self.pr = pr;
         self.ps = ps;
-        if self.payload.elapsed < p.payload_ramp {
-            self.payload.elapsed = (self.payload.elapsed + dt).min(p.payload_ramp);
+        if self.payload.elapsed < self.payload.ramp {
+            self.payload.elapsed = (self.payload.elapsed + dt).min(self.payload.ramp);
         }
         self.t += dt;
         let mut port = [[0.0; 2]; 3];
@@ -896,7 +913,7 @@ impl Physics {
         q_unl: f64,
         iterations: u32,
     ) {
-        let payload = self.payload.mass(self.p.payload_ramp);
+        let payload = self.payload.mass();
         let mut stroke = [0.0; 2];
         let mut vel = [0.0; 2];
         for j in [BOOM, ARM] {

@@ -1,0 +1,401 @@
+//! The simulated machine as the bus sees it: [`Physics`] plus virtual ECUs that speak the
+//! `drivers` codecs, sans-I/O and clock-driven. The real-time shell (SocketCAN, UDP) and the
+//! gateway's lockstep simulation drive the same [`SimulatedMachine`]:
+//!
+//! - [`SimulatedMachine::handle_frame`] takes one received frame at a time stamp;
+//! - [`SimulatedMachine::advance_to`] steps the physics at its fixed dt up to a time stamp
+//!   and emits every frame the devices send in that interval, at their real rates.
+//!
+//! # Devices
+//! | device | sends | receives | behaviour |
+//! |---|---|---|---|
+//! | boom / arm inclinometer | SSI or SSI2 (from `[bus]`), 10 ms | – | chord pitch against gravity + mount offset, low-pass, white noise, the message's quantisation |
+//! | swing encoder | proprietary B, 10 ms | – | counts and speed of the house |
+//! | engine ECU | EEC1, 20 ms | TSC1 | speed control with counter/checksum check; idle when TSC1 stops or is released |
+//! | valve driver | estimated flow per section, 100 ms | AVC per section | a section with no valid command within the timeout is blocked |
+//! | grapple (simulation only) | – | payload message | attach / release, ramped |
+//!
+//! Devices are not synchronised on a real bus; their first transmissions are staggered by a
+//! few milliseconds here, deterministically. Time stamps are integer nanoseconds from the
+//! start of the simulation.
+
+use drivers::engine::{Eec1, OverrideMode, Tsc1Monitor};
+use drivers::inclinometer::SlopeReading;
+use drivers::valve::{EstimatedFlow, ValveState};
+use drivers::{BusMap, BusMessage, CanFrame, DecodeError, Inclinometer, Joint};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, StandardNormal};
+
+use crate::config::{InclinometerConfig, MachineTables};
+use crate::error::Error;
+use crate::physics::{ARM, BOOM, Inputs, Physics, SWING};
+
+const MS: u64 = 1_000_000;
+
+/// What happened to one received frame.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum FrameOutcome {
+    /// A command for one of the virtual devices, acted upon.
+    Applied,
+    /// Not for us (another ECU on the bus, or one of our own transmissions looped back).
+    Ignored,
+    /// Addressed to us but rejected; counted in [`Counters::dropped`].
+    Dropped(DropReason),
+}
+
+/// Why a frame addressed to a virtual device was rejected.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum DropReason {
+    /// It did not decode (length, field ranges, TSC1 checksum or repeated counter).
+    Decode(DecodeError),
+    /// A valve command whose state is neither extend, retract nor block (error / n/a).
+    ValveState,
+    /// A TSC1 asking for torque control or a speed/torque limit, which this engine does not do,
+    /// or a speed request with the speed "not available".
+    Tsc1Mode,
+}
+
+/// Counters of the virtual devices.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct Counters {
+    /// Frames acted upon.
+    pub applied: u64,
+    /// Frames not for us.
+    pub ignored: u64,
+    /// Frames rejected.
+    pub dropped: u64,
+    /// Valve sections that went from commanded to blocked because commands stopped.
+    pub valve_timeouts: u64,
+    /// Times the engine went back to idle because TSC1 stopped.
+    pub tsc1_timeouts: u64,
+    /// Valve commands in the float state, which these closed-centre sections cannot do and
+    /// answer as block.
+    pub float_as_block: u64,
+    /// Frames emitted.
+    pub emitted: u64,
+}
+
+#[derive(Debug, Clone, Copy)]
+struct Section {
+    u: f64,
+    last_valid_ns: Option<u64>,
+    blocked: bool,
+}
+
+#[derive(Debug, Clone)]
+struct Incl {
+    mount_offset: f64,
+    noise_std: f64,
+    tau: f64,
+    filtered: Option<f64>,
+}
+
+impl Incl {
+    fn new(c: &InclinometerConfig) -> Self {
+        Self {
+            mount_offset: c.mount_offset_deg.to_radians(),
+            noise_std: c.noise_std_deg.to_radians(),
+            tau: c.filter_time_constant_s,
+            filtered: None,
+        }
+    }
+
+    /// One sample of the sensor at period `period_s` for true chord pitch `pitch`.
+    fn sample(&mut self, pitch: f64, period_s: f64, rng: &mut ChaCha8Rng) -> f64 {
+        let x = pitch + self.mount_offset;
+        let y = match self.filtered {
+            Some(y) if self.tau > 0.0 => y + (x - y) * (1.0 - (-period_s / self.tau).exp()),
+            _ => x,
+        };
+        self.filtered = Some(y);
+        let n: f64 = StandardNormal.sample(rng);
+        y + self.noise_std * n
+    }
+}
+
+/// Periods and first-transmission phases (ns).
+#[derive(Debug, Clone, Copy)]
+struct Schedule {
+    incl: u64,
+    enc: u64,
+    eec1: u64,
+    flow: u64,
+    valve_timeout: u64,
+    tsc1_timeout: u64,
+    next_incl: [u64; 2],
+    next_enc: u64,
+    next_eec1: u64,
+    next_flow: [u64; 3],
+}
+
+/// Physics plus virtual ECUs; see the module docs.
+#[derive(Debug, Clone)]
+pub struct SimulatedMachine {
+    physics: Physics,
+    bus: BusMap,
+    dt_ns: u64,
+    now_ns: u64,
+    sched: Schedule,
+    sections: [Section; 3],
+    tsc1: Tsc1Monitor,
+    engine_request_rpm: Option<f64>,
+    tsc1_last_ns: u64,
+    incl: [Incl; 2],
+    engine_noise_rpm: f64,
+    rng: ChaCha8Rng,
+    counters: Counters,
+}
+
+impl SimulatedMachine {
+    /// Builds the machine from the tables of one machine TOML.
+    ///
+    /// # Errors
+    /// [`Error::Config`] from the physics, [`Error::Bus`] if the `[bus]` table is invalid.
+    pub fn new(tables: &MachineTables) -> Result<Self, Error> {
+        let physics = Physics::new(&tables.plant, &tables.kinematics)?;
+        let bus = BusMap::new(tables.bus).map_err(|e| Error::Bus(e.to_string()))?;
+        let e = &tables.plant.ecus;
+        let dt_ns = (tables.plant.sim.dt_s * 1e9).round() as u64;
+        let sched = Schedule {
+            incl: u64::from(e.inclinometer_period_ms) * MS,
+            enc: u64::from(e.encoder_period_ms) * MS,
+            eec1: u64::from(e.eec1_period_ms) * MS,
+            flow: u64::from(e.estimated_flow_period_ms) * MS,
+            valve_timeout: u64::from(e.valve_command_timeout_ms) * MS,
+            tsc1_timeout: u64::from(e.tsc1_timeout_ms) * MS,
+            next_incl: [MS, 3 * MS],
+            next_enc: 5 * MS,
+            next_eec1: 7 * MS,
+            next_flow: [11 * MS, 41 * MS, 71 * MS],
+        };
+        let s = &tables.plant.sensors;
+        Ok(Self {
+            physics,
+            bus,
+            dt_ns,
+            now_ns: 0,
+            sched,
+            sections: [Section {
+                u: 0.0,
+                last_valid_ns: None,
+                blocked: true,
+            }; 3],
+            tsc1: Tsc1Monitor::new(),
+            engine_request_rpm: None,
+            tsc1_last_ns: 0,
+            incl: [
+                Incl::new(&s.boom_inclinometer),
+                Incl::new(&s.arm_inclinometer),
+            ],
+            engine_noise_rpm: s.engine_speed_noise_rpm,
+            rng: ChaCha8Rng::seed_from_u64(tables.plant.sim.seed),
+            counters: Counters::default(),
+        })
+    }
+
+    /// Simulated time reached by the physics (ns).
+    #[must_use]
+    pub const fn now_ns(&self) -> u64 {
+        self.now_ns
+    }
+
+    /// The physics (read-only).
+    #[must_use]
+    pub const fn physics(&self) -> &Physics {
+        &self.physics
+    }
+
+    /// The physics, for scenario set-up (`reset`, `set_payload`).
+    pub fn physics_mut(&mut self) -> &mut Physics {
+        &mut self.physics
+    }
+
+    /// The frame map the devices use.
+    #[must_use]
+    pub const fn bus(&self) -> &BusMap {
+        &self.bus
+    }
+
+    /// Device counters.
+    #[must_use]
+    pub const fn counters(&self) -> &Counters {
+        &self.counters
+    }
+
+    /// Per section `[swing, boom, arm]`: blocked by the driver (no valid command yet, or its
+    /// commands stopped for longer than the timeout).
+    #[must_use]
+    pub fn valves_blocked(&self) -> [bool; 3] {
+        [
+            self.sections[0].blocked,
+            self.sections[1].blocked,
+            self.sections[2].blocked,
+        ]
+    }
+
+    /// The valve commands and engine request the physics currently receives.
+    #[must_use]
+    pub fn inputs(&self) -> Inputs {
+        Inputs {
+            valves: [self.sections[0].u, self.sections[1].u, self.sections[2].u],
+            engine_speed_rpm: self.engine_request_rpm.unwrap_or(self.physics.idle_rpm()),
+        }
+    }
+
+    /// Handles one received frame at `now_ns`. Allocation-free; never panics.
+    pub fn handle_frame(&mut self, now_ns: u64, frame: &CanFrame) -> FrameOutcome {
+        let outcome = self.dispatch(now_ns, frame);
+        match outcome {
+            FrameOutcome::Applied => self.counters.applied += 1,
+            FrameOutcome::Ignored => self.counters.ignored += 1,
+            FrameOutcome::Dropped(_) => self.counters.dropped += 1,
+        }
+        outcome
+    }
+
+    fn dispatch(&mut self, now_ns: u64, frame: &CanFrame) -> FrameOutcome {
+        let msg = match self.bus.classify(frame) {
+            Ok(m) => m,
+            // An 11-bit frame is simply not J1939 traffic for these devices.
+            Err(DecodeError::NotExtended(_)) => return FrameOutcome::Ignored,
+            Err(e) => return FrameOutcome::Dropped(DropReason::Decode(e)),
+        };
+        match msg {
+            BusMessage::ValveCommand { joint, command } => {
+                let u = match command.state {
+                    ValveState::Extend | ValveState::Retract | ValveState::Block => command.to_u(),
+                    ValveState::Float => {
+                        self.counters.float_as_block += 1;
+                        0.0
+                    }
+                    ValveState::Error | ValveState::NotAvailable => {
+                        return FrameOutcome::Dropped(DropReason::ValveState);
+                    }
+                };
+                let s = &mut self.sections[joint.index()];
+                s.u = u;
+                s.last_valid_ns = Some(now_ns);
+                s.blocked = false;
+                FrameOutcome::Applied
+            }
+            BusMessage::Tsc1(_) => {
+                // Re-check through the monitor: the counter must move between frames.
+                let checked = match self.tsc1.check(frame) {
+                    Ok(c) => c,
+                    Err(e) => return FrameOutcome::Dropped(DropReason::Decode(e)),
+                };
+                match checked.tsc1.override_mode {
+                    OverrideMode::Disabled => {
+                        self.engine_request_rpm = None;
+                    }
+                    OverrideMode::Speed => match checked.tsc1.requested_speed_rpm.value() {
+                        Some(rpm) => {
+                            self.engine_request_rpm = Some(rpm);
+                            self.tsc1_last_ns = now_ns;
+                        }
+                        None => return FrameOutcome::Dropped(DropReason::Tsc1Mode),
+                    },
+                    _ => return FrameOutcome::Dropped(DropReason::Tsc1Mode),
+                }
+                FrameOutcome::Applied
+            }
+            BusMessage::Payload(cmd) => {
+                match cmd {
+                    drivers::payload::PayloadCommand::Attach { mass_kg, ramp_ms } => self
+                        .physics
+                        .set_payload_ramped(f64::from(mass_kg), f64::from(ramp_ms) * 1e-3),
+                    drivers::payload::PayloadCommand::Release { ramp_ms } => {
+                        self.physics
+                            .set_payload_ramped(0.0, f64::from(ramp_ms) * 1e-3);
+                    }
+                }
+                FrameOutcome::Applied
+            }
+            _ => FrameOutcome::Ignored,
+        }
+    }
+
+    /// Steps the physics at its fixed dt while a whole step fits before `now_ns`, applying the
+    /// device watchdogs each step, and emits every frame due in that interval through `emit`
+    /// (in time order). Allocation-free.
+    pub fn advance_to(&mut self, now_ns: u64, emit: &mut impl FnMut(CanFrame)) {
+        let dt = self.dt_ns as f64 * 1e-9;
+        while self.now_ns + self.dt_ns <= now_ns {
+            self.watchdogs();
+            let inputs = self.inputs();
+            self.physics.step(&inputs, dt);
+            self.now_ns += self.dt_ns;
+            self.transmit(emit);
+        }
+    }
+
+    fn watchdogs(&mut self) {
+        let now = self.now_ns;
+        for s in &mut self.sections {
+            if let Some(t) = s.last_valid_ns
+                && now.saturating_sub(t) > self.sched.valve_timeout
+            {
+                s.last_valid_ns = None;
+                s.u = 0.0;
+                s.blocked = true;
+                self.counters.valve_timeouts += 1;
+            }
+        }
+        if self.engine_request_rpm.is_some()
+            && now.saturating_sub(self.tsc1_last_ns) > self.sched.tsc1_timeout
+        {
+            self.engine_request_rpm = None;
+            self.tsc1.reset();
+            self.counters.tsc1_timeouts += 1;
+        }
+    }
+
+    fn transmit(&mut self, emit: &mut impl FnMut(CanFrame)) {
+        let now = self.now_ns;
+        let o = *self.physics.outputs();
+        let sensors = [
+            (Inclinometer::Boom, o.q[BOOM]),
+            (Inclinometer::Arm, o.q[BOOM] + o.q[ARM]),
+        ];
+        for (i, (sensor, pitch)) in sensors.into_iter().enumerate() {
+            if self.sched.next_incl[i] <= now {
+                self.sched.next_incl[i] += self.sched.incl;
+                let period = self.sched.incl as f64 * 1e-9;
+                let measured = self.incl[i].sample(pitch, period, &mut self.rng);
+                let reading = SlopeReading::new(measured, 0.0, period * 1e3);
+                emit(self.bus.encode_slope(sensor, &reading));
+                self.counters.emitted += 1;
+            }
+        }
+        if self.sched.next_enc <= now {
+            self.sched.next_enc += self.sched.enc;
+            emit(self.bus.encode_swing(
+                o.q[SWING],
+                o.qd[SWING],
+                drivers::encoder::EncoderStatus::Ok,
+            ));
+            self.counters.emitted += 1;
+        }
+        if self.sched.next_eec1 <= now {
+            self.sched.next_eec1 += self.sched.eec1;
+            let n: f64 = StandardNormal.sample(&mut self.rng);
+            let rpm = o.engine_rpm + self.engine_noise_rpm * n;
+            emit(self.bus.encode_eec1(&Eec1::speed(rpm.max(0.0))));
+            self.counters.emitted += 1;
+        }
+        let fail_safe = self.bus.config().valves.fail_safe;
+        for (i, joint) in Joint::ALL.into_iter().enumerate() {
+            if self.sched.next_flow[i] <= now {
+                self.sched.next_flow[i] += self.sched.flow;
+                // A driver estimates flow from its spool position (it has no flow meter).
+                let mut flow = EstimatedFlow::from_u(o.spool[i], fail_safe);
+                if self.sections[i].blocked {
+                    flow.state = ValveState::Block;
+                }
+                emit(self.bus.encode_estimated_flow(joint, &flow));
+                self.counters.emitted += 1;
+            }
+        }
+    }
+}
