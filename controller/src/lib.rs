@@ -5,9 +5,11 @@
 #![deny(missing_docs)]
 
 pub mod align;
+pub mod config;
 pub mod error;
 pub mod kernels;
 pub mod model;
+pub mod online;
 #[cfg(test)]
 mod reference;
 pub mod rng;

@@ -81,3 +81,90 @@ pub(crate) fn predict(w: &SsmpWeights, cells: &[[f32; CELL_DIM]], u: &[f32]) -> 
         })
         .collect()
 }
+
+/// The online MLP in f64 over its padded parameter layout (`w1: hidp x inp`, `w2: hidp x hidp`,
+/// `w3: op x hidp`, row-major).
+#[derive(Clone, Debug)]
+pub(crate) struct RefH {
+    pub w: [Vec<f64>; 6],
+    pub inp: usize,
+    pub hidp: usize,
+    pub op: usize,
+}
+
+impl RefH {
+    pub(crate) fn from_model(m: &crate::online::OnlineModel) -> Self {
+        let p = m.parameters();
+        let (inp, hidp, op) = m.strides();
+        let w = core::array::from_fn(|i| p[i].iter().map(|&x| f64::from(x)).collect());
+        Self { w, inp, hidp, op }
+    }
+
+    fn layer(w: &[f64], b: &[f64], x: &[f64], n_out: usize) -> Vec<f64> {
+        let n_in = x.len();
+        (0..n_out).map(|o| b[o] + (0..n_in).map(|c| w[o * n_in + c] * x[c]).sum::<f64>()).collect()
+    }
+
+    /// `(z1, z2, out)`.
+    pub(crate) fn forward(&self, x: &[f64]) -> (Vec<f64>, Vec<f64>, Vec<f64>) {
+        let z1 = Self::layer(&self.w[0], &self.w[1], x, self.hidp);
+        let a1: Vec<f64> = z1.iter().map(|v| v.max(0.0)).collect();
+        let z2 = Self::layer(&self.w[2], &self.w[3], &a1, self.hidp);
+        let a2: Vec<f64> = z2.iter().map(|v| v.max(0.0)).collect();
+        let out = Self::layer(&self.w[4], &self.w[5], &a2, self.op);
+        (z1, z2, out)
+    }
+
+    /// Batch loss `(1/B) sum_b ||H(x_b) - t_b||^2` over the first `n_out` outputs.
+    pub(crate) fn loss(&self, xs: &[Vec<f64>], ts: &[Vec<f64>], n_out: usize) -> f64 {
+        xs.iter()
+            .zip(ts)
+            .map(|(x, t)| {
+                let (_, _, o) = self.forward(x);
+                (0..n_out).map(|i| (o[i] - t[i]).powi(2)).sum::<f64>()
+            })
+            .sum::<f64>()
+            / xs.len() as f64
+    }
+
+    /// One SGD step on the batch, gradients by backpropagation written out longhand.
+    pub(crate) fn sgd_step(&mut self, xs: &[Vec<f64>], ts: &[Vec<f64>], n_out: usize, lr_w: f64, lr_b: f64) {
+        let (inp, hidp, op) = (self.inp, self.hidp, self.op);
+        let mut g: [Vec<f64>; 6] = core::array::from_fn(|i| vec![0.0; self.w[i].len()]);
+        let nb = xs.len() as f64;
+        for (x, t) in xs.iter().zip(ts) {
+            let (z1, z2, o) = self.forward(x);
+            let a1: Vec<f64> = z1.iter().map(|v| v.max(0.0)).collect();
+            let a2: Vec<f64> = z2.iter().map(|v| v.max(0.0)).collect();
+            let d3: Vec<f64> = (0..op).map(|i| if i < n_out { 2.0 * (o[i] - t[i]) / nb } else { 0.0 }).collect();
+            let d2: Vec<f64> = (0..hidp)
+                .map(|u| if z2[u] > 0.0 { (0..op).map(|i| self.w[4][i * hidp + u] * d3[i]).sum() } else { 0.0 })
+                .collect();
+            let d1: Vec<f64> = (0..hidp)
+                .map(|u| if z1[u] > 0.0 { (0..hidp).map(|i| self.w[2][i * hidp + u] * d2[i]).sum() } else { 0.0 })
+                .collect();
+            for i in 0..op {
+                for u in 0..hidp {
+                    g[4][i * hidp + u] += d3[i] * a2[u];
+                }
+                g[5][i] += d3[i];
+            }
+            for i in 0..hidp {
+                for u in 0..hidp {
+                    g[2][i * hidp + u] += d2[i] * a1[u];
+                }
+                g[3][i] += d2[i];
+                for c in 0..inp {
+                    g[0][i * inp + c] += d1[i] * x[c];
+                }
+                g[1][i] += d1[i];
+            }
+        }
+        for k in 0..6 {
+            let lr = if k % 2 == 0 { lr_w } else { lr_b };
+            for (w, gw) in self.w[k].iter_mut().zip(&g[k]) {
+                *w -= lr * gw;
+            }
+        }
+    }
+}

@@ -1,0 +1,571 @@
+//! The online residual model H (paper eq. 5 and 6): an MLP `13h + 4N -> hid -> hid -> 3N` with
+//! ReLU, trained during the task by mini-batch SGD on the offline model's residual.
+//!
+//! # Data
+//! Input (`inp` floats): `[u_norm (4N, padded to up), history cells (13h, padded)]`, the same
+//! normalised numbers G and the LSTM see. Target: the residual in G's normalised output units,
+//! `(actual change - offline prediction) / (output max - output min)`, so `G + H` is the
+//! corrected normalised prediction. Samples live in a ring of `buffer_len`.
+//!
+//! # Training
+//! Each call to [`OnlineModel::train`] runs `loops_per_tick` SGD steps on
+//! `L = (1/B) sum_b ||H(x_b) - r_b||^2` with `W -= eta_w dL/dW`, `b -= eta_b dL/db`, once the
+//! ring holds at least `batch` samples. Activations are feature-major (`features x B`, `B`
+//! padded to 16 with masked columns) so every product is one [`kernels::gemm`].
+//!
+//! With [`BatchSelection::Latest`] the batch is the same for all loops of a tick, and the
+//! first layer (`hid x 320` at `h = 20, N = 10`, two thirds of the arithmetic) does not have to
+//! be multiplied again in every loop: with `Z1 = W1 X + b1` and `W1' = W1 - eta D1^T X`,
+//! `Z1' = Z1 - eta D1 (X^T X)`, where the Gram matrix `X^T X` is `B x B`. The loops update `Z1`
+//! through it and the accumulated `sum D1` is applied to `W1` once at the end: exact algebra,
+//! 7.7 instead of 18 MFLOP per tick at the paper's sizes. [`BatchSelection::Random`] redraws
+//! the batch every loop and takes the direct route.
+//!
+//! # Safety net
+//! After training, every weight must be finite and below `1e6` in magnitude; otherwise the
+//! model is reset to its initial weights (the NMPC falls back to the offline model) and the
+//! status says [`TrainOutcome::Diverged`].
+#![allow(clippy::too_many_arguments)]
+
+use crate::align::{AlignedBuf, pad16};
+use crate::config::{BatchSelection, OnlineConfig};
+use crate::kernels::{self, Isa, Lhs};
+use crate::rng::SplitMix64;
+
+/// A weight beyond this magnitude means SGD diverged.
+const WEIGHT_LIMIT: f32 = 1e6;
+
+/// What one [`OnlineModel::train`] call did.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum TrainOutcome {
+    /// Online learning is disabled.
+    Disabled,
+    /// Fewer than `batch` samples so far.
+    Waiting,
+    /// `loops` SGD steps taken.
+    Trained,
+    /// The weights blew up; the model was reset to its initial weights.
+    Diverged,
+}
+
+/// Status of one training call.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct TrainStatus {
+    /// What happened.
+    pub outcome: TrainOutcome,
+    /// SGD steps taken.
+    pub loops: u32,
+    /// Batch loss before the first step (normalised units squared, summed over outputs).
+    pub loss_first: f32,
+    /// Batch loss before the last step.
+    pub loss_last: f32,
+    /// Samples in the ring.
+    pub samples: usize,
+}
+
+/// Scratch of one forward pass of H, kept for its VJP.
+#[derive(Clone, Debug)]
+pub struct HTape {
+    z1: AlignedBuf,
+    a1: AlignedBuf,
+    idx1: Vec<u32>,
+    nnz1: usize,
+    z2: AlignedBuf,
+    a2: AlignedBuf,
+    idx2: Vec<u32>,
+    nnz2: usize,
+    ga: AlignedBuf,
+    gb: AlignedBuf,
+    bval: AlignedBuf,
+    /// Normalised residual prediction (`op`).
+    pub out: AlignedBuf,
+}
+
+/// The online MLP, its sample ring and its training scratch.
+#[derive(Clone, Debug)]
+pub struct OnlineModel {
+    isa: Isa,
+    n_u: usize,
+    up: usize,
+    n_hist: usize,
+    inp: usize,
+    hid: usize,
+    hidp: usize,
+    n_out: usize,
+    op: usize,
+    lr_w: f32,
+    lr_b: f32,
+    loops: u32,
+    batch: usize,
+    bp: usize,
+    selection: BatchSelection,
+    enabled: bool,
+    init_scale: f32,
+    seed: u64,
+    rng: SplitMix64,
+    w1: AlignedBuf,
+    b1: AlignedBuf,
+    w2: AlignedBuf,
+    b2: AlignedBuf,
+    w3: AlignedBuf,
+    b3: AlignedBuf,
+    cap: usize,
+    ring_x: AlignedBuf,
+    ring_t: AlignedBuf,
+    head: usize,
+    count: usize,
+    slots: Vec<usize>,
+    xs: AlignedBuf,
+    xt: AlignedBuf,
+    tt: AlignedBuf,
+    gram: AlignedBuf,
+    z1t: AlignedBuf,
+    a1t: AlignedBuf,
+    a1s: AlignedBuf,
+    z2t: AlignedBuf,
+    a2t: AlignedBuf,
+    a2s: AlignedBuf,
+    z3t: AlignedBuf,
+    d3t: AlignedBuf,
+    d2t: AlignedBuf,
+    d1t: AlignedBuf,
+    d1sum: AlignedBuf,
+    rowsum: AlignedBuf,
+}
+
+/// `dst[r * ld_dst + c] = src[c * ld_src + r]` for `r < rows`, `c < cols`.
+fn transpose(src: &[f32], ld_src: usize, rows: usize, cols: usize, dst: &mut [f32], ld_dst: usize) {
+    for c in 0..cols {
+        let s = &src[c * ld_src..c * ld_src + rows];
+        for (r, &v) in s.iter().enumerate() {
+            dst[r * ld_dst + c] = v;
+        }
+    }
+}
+
+/// Each row `i < rows` of `z` (stride `ld`, `n` columns) set to `b[i]`.
+fn broadcast_rows(z: &mut [f32], b: &[f32], rows: usize, ld: usize) {
+    for (row, &bi) in z.chunks_exact_mut(ld).zip(b).take(rows) {
+        row.fill(bi);
+    }
+}
+
+/// `z *= (pre > 0)` element-wise (NaN passes through).
+fn relu_mask(z: &mut [f32], pre: &[f32]) {
+    for (d, &p) in z.iter_mut().zip(pre) {
+        if p <= 0.0 {
+            *d = 0.0;
+        }
+    }
+}
+
+/// `out[i] = sum_b d[i * ld + b]` for `b < cols`.
+fn row_sums(d: &[f32], ld: usize, cols: usize, out: &mut [f32]) {
+    for (o, row) in out.iter_mut().zip(d.chunks_exact(ld)) {
+        *o = row[..cols].iter().sum();
+    }
+}
+
+impl OnlineModel {
+    /// A model for `n_u = 4N` future inputs, `n_hist = 13h` history features and `n_out = 3N`
+    /// outputs, initialised from `cfg.seed`. Memory: the weights, a ring of `buffer_len`
+    /// samples (`(inp + op)` floats each) and about `(inp + 6 hid + 3 op + B) * B` floats of
+    /// training scratch, all allocated here.
+    #[must_use]
+    pub fn new(n_u: usize, n_hist: usize, n_out: usize, cfg: &OnlineConfig, isa: Isa) -> Self {
+        let up = pad16(n_u);
+        let inp = up + pad16(n_hist);
+        let hid = cfg.hidden;
+        let hidp = pad16(hid);
+        let op = pad16(n_out);
+        let bp = pad16(cfg.batch);
+        let cap = cfg.buffer_len;
+        let z = AlignedBuf::zeros;
+        let mut m = Self {
+            isa,
+            n_u,
+            up,
+            n_hist,
+            inp,
+            hid,
+            hidp,
+            n_out,
+            op,
+            lr_w: cfg.learning_rate,
+            lr_b: cfg.bias_rate(),
+            loops: cfg.loops_per_tick,
+            batch: cfg.batch,
+            bp,
+            selection: cfg.batch_selection,
+            enabled: cfg.enabled,
+            init_scale: cfg.init_scale,
+            seed: cfg.seed,
+            rng: SplitMix64::new(cfg.seed),
+            w1: z(hidp * inp),
+            b1: z(hidp),
+            w2: z(hidp * hidp),
+            b2: z(hidp),
+            w3: z(op * hidp),
+            b3: z(op),
+            cap,
+            ring_x: z(cap * inp),
+            ring_t: z(cap * op),
+            head: 0,
+            count: 0,
+            slots: vec![0; cfg.batch],
+            xs: z(bp * inp),
+            xt: z(inp * bp),
+            tt: z(op * bp),
+            gram: z(bp * bp),
+            z1t: z(hidp * bp),
+            a1t: z(hidp * bp),
+            a1s: z(bp * hidp),
+            z2t: z(hidp * bp),
+            a2t: z(hidp * bp),
+            a2s: z(bp * hidp),
+            z3t: z(op * bp),
+            d3t: z(op * bp),
+            d2t: z(hidp * bp),
+            d1t: z(hidp * bp),
+            d1sum: z(hidp * bp),
+            rowsum: z(hidp.max(op)),
+        };
+        m.reset();
+        m
+    }
+
+    /// Input length `inp` (padded).
+    #[must_use]
+    pub const fn input_len(&self) -> usize {
+        self.inp
+    }
+
+    /// Offset of the history part in an input vector (`up`).
+    #[must_use]
+    pub const fn history_offset(&self) -> usize {
+        self.up
+    }
+
+    /// Padded output length.
+    #[must_use]
+    pub const fn output_len(&self) -> usize {
+        self.op
+    }
+
+    /// Padded hidden width.
+    #[must_use]
+    pub const fn hidden_len(&self) -> usize {
+        self.hidp
+    }
+
+    /// Samples in the ring.
+    #[must_use]
+    pub const fn samples(&self) -> usize {
+        self.count
+    }
+
+    /// Whether online learning is enabled.
+    #[must_use]
+    pub const fn enabled(&self) -> bool {
+        self.enabled
+    }
+
+    /// Back to the initial weights (same seed, same weights) and an empty ring: the start of a
+    /// task. Hidden layers use PyTorch's default `U(+-1/sqrt(fan_in))`, the output layer that
+    /// times `init_scale`; biases are zero, padding stays zero.
+    pub fn reset(&mut self) {
+        let mut rng = SplitMix64::new(self.seed);
+        self.rng = SplitMix64::new(self.seed ^ 0x5EED_0000_0000_0001);
+        let (inp, hidp, up) = (self.inp, self.hidp, self.up);
+        self.w1.fill(0.0);
+        self.w2.fill(0.0);
+        self.w3.fill(0.0);
+        let a1 = 1.0 / ((self.n_u + self.n_hist) as f32).sqrt();
+        for o in 0..self.hid {
+            let row = &mut self.w1[o * inp..(o + 1) * inp];
+            for v in &mut row[..self.n_u] {
+                *v = rng.symmetric(a1);
+            }
+            for v in &mut row[up..up + self.n_hist] {
+                *v = rng.symmetric(a1);
+            }
+        }
+        let a2 = 1.0 / (self.hid as f32).sqrt();
+        for o in 0..self.hid {
+            for v in &mut self.w2[o * hidp..o * hidp + self.hid] {
+                *v = rng.symmetric(a2);
+            }
+        }
+        let a3 = self.init_scale * a2;
+        for o in 0..self.n_out {
+            for v in &mut self.w3[o * hidp..o * hidp + self.hid] {
+                *v = rng.symmetric(a3);
+            }
+        }
+        self.b1.fill(0.0);
+        self.b2.fill(0.0);
+        self.b3.fill(0.0);
+        self.head = 0;
+        self.count = 0;
+    }
+
+    /// Scratch for [`Self::forward`] / [`Self::vjp`].
+    #[must_use]
+    pub fn tape(&self) -> HTape {
+        let z = AlignedBuf::zeros;
+        HTape {
+            z1: z(self.hidp),
+            a1: z(self.hidp),
+            idx1: vec![0; self.hidp],
+            nnz1: 0,
+            z2: z(self.hidp),
+            a2: z(self.hidp),
+            idx2: vec![0; self.hidp],
+            nnz2: 0,
+            ga: z(self.hidp),
+            gb: z(self.hidp),
+            bval: z(self.hidp),
+            out: z(self.op),
+        }
+    }
+
+    /// Stores one training sample: `x` (`inp`, see module docs) and the normalised residual
+    /// `target` (`3N`). The oldest sample is overwritten when the ring is full.
+    pub fn push_sample(&mut self, x: &[f32], target: &[f32]) {
+        let (inp, op) = (self.inp, self.op);
+        let s = self.head;
+        self.ring_x[s * inp..(s + 1) * inp].copy_from_slice(&x[..inp]);
+        let t = &mut self.ring_t[s * op..(s + 1) * op];
+        t[..self.n_out].copy_from_slice(&target[..self.n_out]);
+        self.head = (s + 1) % self.cap;
+        self.count = (self.count + 1).min(self.cap);
+    }
+
+    /// The first-layer term on the history part of an input: `ch = W1[:, hist] hist + b1`
+    /// (`hidp`); `hist` is the history part (`inp - up` floats).
+    pub fn history_term(&self, hist: &[f32], ch: &mut [f32]) {
+        ch[..self.hidp].copy_from_slice(&self.b1);
+        let k = self.inp - self.up;
+        kernels::dot_rows(self.isa, self.hid, k, &self.w1[self.up..], self.inp, hist, ch);
+    }
+
+    /// Forward pass from the history term and the normalised future inputs (`up`); the output
+    /// is left in `tape.out`.
+    pub fn forward(&self, ch: &[f32], u_norm: &[f32], tape: &mut HTape) {
+        let (isa, hid, hidp) = (self.isa, self.hid, self.hidp);
+        tape.z1.copy_from_slice(&ch[..hidp]);
+        kernels::dot_rows(isa, hid, self.up, &self.w1, self.inp, u_norm, &mut tape.z1);
+        tape.a1.copy_from_slice(&tape.z1);
+        kernels::relu(isa, &mut tape.a1);
+        tape.nnz1 = kernels::relu_compact(isa, &tape.z1, &mut tape.idx1, &mut tape.bval);
+        tape.z2.copy_from_slice(&self.b2);
+        kernels::dot_rows(isa, hid, hidp, &self.w2, hidp, &tape.a1, &mut tape.z2);
+        tape.a2.copy_from_slice(&tape.z2);
+        kernels::relu(isa, &mut tape.a2);
+        tape.nnz2 = kernels::relu_compact(isa, &tape.z2, &mut tape.idx2, &mut tape.bval);
+        tape.out.copy_from_slice(&self.b3);
+        kernels::dot_rows(isa, self.n_out, hidp, &self.w3, hidp, &tape.a2, &mut tape.out);
+    }
+
+    /// Adds `(dH/du_norm)^T g_out` to `g_u` (`up`) at the taped point.
+    pub fn vjp(&self, tape: &mut HTape, g_out: &[f32], g_u: &mut [f32]) {
+        let (isa, hidp, op, up) = (self.isa, self.hidp, self.op, self.up);
+        tape.ga.fill(0.0);
+        kernels::gemm(isa, 1, hidp, op, 1.0, Lhs::rows(g_out, op), &self.w3, hidp, &mut tape.ga, hidp);
+        let n2 = tape.nnz2;
+        for (v, &i) in tape.bval.iter_mut().zip(&tape.idx2[..n2]) {
+            *v = tape.ga[i as usize];
+        }
+        tape.gb.fill(0.0);
+        kernels::spmv(isa, &tape.idx2[..n2], &tape.bval[..n2], &self.w2, hidp, hidp, &mut tape.gb);
+        let n1 = tape.nnz1;
+        for (v, &i) in tape.bval.iter_mut().zip(&tape.idx1[..n1]) {
+            *v = tape.gb[i as usize];
+        }
+        kernels::spmv(isa, &tape.idx1[..n1], &tape.bval[..n1], &self.w1, self.inp, up, g_u);
+    }
+
+    /// Ring slots of the next batch.
+    fn draw_batch(&mut self) {
+        let newest = self.head + self.cap - 1;
+        for b in 0..self.batch {
+            let age = match self.selection {
+                BatchSelection::Latest => b,
+                BatchSelection::Random => self.rng.below(self.count),
+            };
+            self.slots[b] = (newest - age) % self.cap;
+        }
+    }
+
+    /// Gathers the drawn samples into `xs` (sample-major), `xt` (feature-major) and `tt`.
+    fn gather(&mut self) {
+        let (inp, op, bp) = (self.inp, self.op, self.bp);
+        for (b, &s) in self.slots.iter().enumerate() {
+            self.xs[b * inp..(b + 1) * inp].copy_from_slice(&self.ring_x[s * inp..(s + 1) * inp]);
+            for o in 0..op {
+                self.tt[o * bp + b] = self.ring_t[s * op + o];
+            }
+        }
+        transpose(&self.xs, inp, inp, self.batch, &mut self.xt, bp);
+    }
+
+    /// One forward and backward pass of the batch from `z1t`; applies the updates of layers 2
+    /// and 3 and the biases, leaves `d1t` for the caller. Returns the batch loss.
+    fn step_upper(&mut self) -> f32 {
+        let (isa, hidp, op, bp, nb) = (self.isa, self.hidp, self.op, self.bp, self.batch);
+        self.a1t.copy_from_slice(&self.z1t);
+        kernels::relu(isa, &mut self.a1t);
+        broadcast_rows(&mut self.z2t, &self.b2, hidp, bp);
+        kernels::gemm(isa, hidp, bp, hidp, 1.0, Lhs::rows(&self.w2, hidp), &self.a1t, bp, &mut self.z2t, bp);
+        self.a2t.copy_from_slice(&self.z2t);
+        kernels::relu(isa, &mut self.a2t);
+        broadcast_rows(&mut self.z3t, &self.b3, op, bp);
+        kernels::gemm(isa, op, bp, hidp, 1.0, Lhs::rows(&self.w3, hidp), &self.a2t, bp, &mut self.z3t, bp);
+        // dL/dZ3 = (2/B)(Z3 - T) on the real samples, zero on the padding columns.
+        let scale = 2.0 / nb as f32;
+        let mut loss = 0.0f32;
+        for o in 0..self.n_out {
+            let (z, t, d) = (&self.z3t[o * bp..], &self.tt[o * bp..], &mut self.d3t[o * bp..o * bp + bp]);
+            for b in 0..nb {
+                let e = z[b] - t[b];
+                loss += e * e;
+                d[b] = scale * e;
+            }
+        }
+        loss /= nb as f32;
+        // Backward through the current W3 and W2, before they change.
+        self.d2t.fill(0.0);
+        kernels::gemm(isa, hidp, bp, op, 1.0, Lhs::transposed(&self.w3, hidp), &self.d3t, bp, &mut self.d2t, bp);
+        relu_mask(&mut self.d2t, &self.z2t);
+        self.d1t.fill(0.0);
+        kernels::gemm(isa, hidp, bp, hidp, 1.0, Lhs::transposed(&self.w2, hidp), &self.d2t, bp, &mut self.d1t, bp);
+        relu_mask(&mut self.d1t, &self.z1t);
+        // Updates of layers 3 and 2: W -= eta_w D A^T, b -= eta_b D 1.
+        transpose(&self.a2t, bp, bp, hidp, &mut self.a2s, hidp);
+        transpose(&self.a1t, bp, bp, hidp, &mut self.a1s, hidp);
+        kernels::gemm(isa, op, hidp, bp, -self.lr_w, Lhs::rows(&self.d3t, bp), &self.a2s, hidp, &mut self.w3, hidp);
+        kernels::gemm(isa, hidp, hidp, bp, -self.lr_w, Lhs::rows(&self.d2t, bp), &self.a1s, hidp, &mut self.w2, hidp);
+        row_sums(&self.d3t, bp, nb, &mut self.rowsum[..op]);
+        for (b, &g) in self.b3.iter_mut().zip(self.rowsum.iter()) {
+            *b -= self.lr_b * g;
+        }
+        row_sums(&self.d2t, bp, nb, &mut self.rowsum[..hidp]);
+        for (b, &g) in self.b2.iter_mut().zip(self.rowsum.iter()) {
+            *b -= self.lr_b * g;
+        }
+        row_sums(&self.d1t, bp, nb, &mut self.rowsum[..hidp]);
+        for (b, &g) in self.b1.iter_mut().zip(self.rowsum.iter()) {
+            *b -= self.lr_b * g;
+        }
+        loss
+    }
+
+    /// `Z1 = W1 X + b1` for the gathered batch.
+    fn first_layer(&mut self) {
+        let (hidp, bp, inp) = (self.hidp, self.bp, self.inp);
+        broadcast_rows(&mut self.z1t, &self.b1, hidp, bp);
+        kernels::gemm(self.isa, hidp, bp, inp, 1.0, Lhs::rows(&self.w1, inp), &self.xt, bp, &mut self.z1t, bp);
+    }
+
+    /// `loops_per_tick` SGD steps (see module docs). Allocation-free.
+    pub fn train(&mut self) -> TrainStatus {
+        let mut status = TrainStatus {
+            outcome: TrainOutcome::Trained,
+            loops: 0,
+            loss_first: f32::NAN,
+            loss_last: f32::NAN,
+            samples: self.count,
+        };
+        if !self.enabled {
+            status.outcome = TrainOutcome::Disabled;
+            return status;
+        }
+        if self.count < self.batch || self.loops == 0 {
+            status.outcome = TrainOutcome::Waiting;
+            return status;
+        }
+        let (isa, hidp, bp, inp) = (self.isa, self.hidp, self.bp, self.inp);
+        match self.selection {
+            BatchSelection::Latest => {
+                self.draw_batch();
+                self.gather();
+                self.gram.fill(0.0);
+                kernels::gemm(isa, bp, bp, inp, 1.0, Lhs::rows(&self.xs, inp), &self.xt, bp, &mut self.gram, bp);
+                self.first_layer();
+                self.d1sum.fill(0.0);
+                for l in 0..self.loops {
+                    let loss = self.step_upper();
+                    if l == 0 {
+                        status.loss_first = loss;
+                    }
+                    status.loss_last = loss;
+                    // Z1 follows W1 through the Gram matrix; the bias step moves every column.
+                    for (s, &d) in self.d1sum.iter_mut().zip(self.d1t.iter()) {
+                        *s += d;
+                    }
+                    kernels::gemm(isa, hidp, bp, bp, -self.lr_w, Lhs::rows(&self.d1t, bp), &self.gram, bp, &mut self.z1t, bp);
+                    for (row, &g) in self.z1t.chunks_exact_mut(bp).zip(self.rowsum.iter()) {
+                        for z in row {
+                            *z -= self.lr_b * g;
+                        }
+                    }
+                }
+                kernels::gemm(isa, hidp, inp, bp, -self.lr_w, Lhs::rows(&self.d1sum, bp), &self.xs, inp, &mut self.w1, inp);
+            }
+            BatchSelection::Random => {
+                for l in 0..self.loops {
+                    self.draw_batch();
+                    self.gather();
+                    self.first_layer();
+                    let loss = self.step_upper();
+                    if l == 0 {
+                        status.loss_first = loss;
+                    }
+                    status.loss_last = loss;
+                    kernels::gemm(isa, hidp, inp, bp, -self.lr_w, Lhs::rows(&self.d1t, bp), &self.xs, inp, &mut self.w1, inp);
+                }
+            }
+        }
+        status.loops = self.loops;
+        if !self.weights_healthy() {
+            self.reset();
+            status.outcome = TrainOutcome::Diverged;
+            status.samples = 0;
+        }
+        status
+    }
+
+    /// Every weight and bias finite and within [`WEIGHT_LIMIT`].
+    fn weights_healthy(&self) -> bool {
+        [&self.w1, &self.b1, &self.w2, &self.b2, &self.w3, &self.b3]
+            .iter()
+            .all(|w| w.iter().fold(true, |ok, &x| ok & (x.abs() <= WEIGHT_LIMIT)))
+    }
+
+    /// Forward pass on a full input `x` (`inp`): history term plus [`Self::forward`]. For tests
+    /// and diagnostics (allocates nothing but needs a tape and an `hidp` buffer).
+    pub fn predict(&self, x: &[f32], ch: &mut [f32], tape: &mut HTape) {
+        self.history_term(&x[self.up..], ch);
+        self.forward(ch, &x[..self.up], tape);
+    }
+
+    /// Read access to the parameters `(w1, b1, w2, b2, w3, b3)` in padded row-major layout.
+    #[must_use]
+    pub fn parameters(&self) -> [&[f32]; 6] {
+        [&self.w1, &self.b1, &self.w2, &self.b2, &self.w3, &self.b3]
+    }
+
+    /// Mutable access to the parameters (same order), for tests and for loading a snapshot.
+    pub fn parameters_mut(&mut self) -> [&mut [f32]; 6] {
+        [&mut self.w1, &mut self.b1, &mut self.w2, &mut self.b2, &mut self.w3, &mut self.b3]
+    }
+
+    /// `(inp, hidp, op)`: row strides of the parameters.
+    #[must_use]
+    pub const fn strides(&self) -> (usize, usize, usize) {
+        (self.inp, self.hidp, self.op)
+    }
+}
+
+#[cfg(test)]
+mod tests;
