@@ -248,9 +248,8 @@ fn every_message_round_trips() {
 
 #[test]
 fn authentic_but_malformed_bodies_are_rejected() {
-    // The sender refuses nothing at the body level, so build authentic packets with bad bodies
-    // by sealing a heartbeat and rewriting kind/body before the tag is computed: use the HMAC
-    // suite and recompute the tag with the sender's own key schedule.
+    // The sender cannot produce bad bodies, so build authentic packets by hand: the header laid
+    // out byte by byte, the body as given, and the HMAC tag under the direction subkey.
     let sub = key().subkey(Direction::StationToGateway);
     let make = |kind: u8, body: &[u8]| {
         let mut p = vec![0x58, 0x4C, 1, 2, kind, 0];
