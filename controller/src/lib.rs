@@ -9,7 +9,9 @@ pub mod config;
 pub mod error;
 pub mod kernels;
 pub mod model;
+pub mod nmpc;
 pub mod online;
+pub mod pid;
 #[cfg(test)]
 mod reference;
 pub mod rng;

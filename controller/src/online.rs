@@ -264,6 +264,16 @@ impl OnlineModel {
         self.count
     }
 
+    /// The stored sample `age` ticks old (0 = newest): `(input, target)`, `inp` and `op`
+    /// floats.
+    #[must_use]
+    pub fn sample(&self, age: usize) -> Option<(&[f32], &[f32])> {
+        (age < self.count).then(|| {
+            let s = (self.head + self.cap - 1 - age) % self.cap;
+            (&self.ring_x[s * self.inp..(s + 1) * self.inp], &self.ring_t[s * self.op..(s + 1) * self.op])
+        })
+    }
+
     /// Whether online learning is enabled.
     #[must_use]
     pub const fn enabled(&self) -> bool {

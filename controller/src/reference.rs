@@ -168,3 +168,11 @@ impl RefH {
         }
     }
 }
+
+/// Relative error of two gradient vectors in the 2-norm.
+pub(crate) fn rel_err(a: &[f64], b: &[f64]) -> f64 {
+    let d: f64 = a.iter().zip(b).map(|(x, y)| (x - y) * (x - y)).sum::<f64>().sqrt();
+    let na: f64 = a.iter().map(|x| x * x).sum::<f64>().sqrt();
+    let nb: f64 = b.iter().map(|x| x * x).sum::<f64>().sqrt();
+    d / na.max(nb).max(1e-30)
+}

@@ -2,7 +2,7 @@
 
 use super::*;
 use crate::model::ModelMeta;
-use crate::reference;
+use crate::reference::{self, rel_err};
 use crate::rng::SplitMix64;
 
 fn random_inputs(w: &SsmpWeights, rng: &mut SplitMix64) -> (Vec<[f32; CELL_DIM]>, Vec<f32>) {
@@ -47,14 +47,6 @@ fn predict_matches_f64_reference_on_every_isa() {
             }
         }
     }
-}
-
-/// Relative error of two gradient vectors in the 2-norm.
-pub(crate) fn rel_err(a: &[f64], b: &[f64]) -> f64 {
-    let d: f64 = a.iter().zip(b).map(|(x, y)| (x - y) * (x - y)).sum::<f64>().sqrt();
-    let na: f64 = a.iter().map(|x| x * x).sum::<f64>().sqrt();
-    let nb: f64 = b.iter().map(|x| x * x).sum::<f64>().sqrt();
-    d / na.max(nb).max(1e-30)
 }
 
 /// The ReLU activation pattern of a taped forward pass.

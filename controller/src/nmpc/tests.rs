@@ -1,0 +1,527 @@
+//! The NMPC: gradient of the whole cost, residual samples, GD behaviour, constraints, errors,
+//! gear selection and cooldown, warm start.
+
+use super::*;
+use crate::config::{BatchSelection, OnlineConfig};
+use crate::model::ModelMeta;
+use crate::reference::{self, RefH};
+use crate::rng::SplitMix64;
+
+const DT_NS: u64 = 20_000_000;
+
+fn random_setup(h: usize, n: usize, j: usize, seed: u64) -> (ControllerConfig, SsmpWeights) {
+    let mut cfg = ControllerConfig::for_dims(h, n, j);
+    cfg.online = OnlineConfig { init_scale: 1.0, ..OnlineConfig::with_learning_rate(0.01) };
+    (cfg, SsmpWeights::random(ModelMeta::new(h, n, j, 20), seed))
+}
+
+fn random_state(rng: &mut SplitMix64) -> [f32; STATE_DIM] {
+    core::array::from_fn(|_| rng.symmetric(0.8))
+}
+
+fn random_applied(rng: &mut SplitMix64) -> [f32; INPUT_DIM] {
+    [rng.symmetric(1.0), rng.symmetric(1.0), rng.symmetric(1.0), 1150.0 + 300.0 * rng.below(3) as f32]
+}
+
+/// Runs `ticks` prepare + solve + learn steps on random measurements; returns the raw cells.
+fn drive(c: &mut Nmpc, rng: &mut SplitMix64, ticks: usize, r_pos: &[f32], r_vel: &[f32]) -> Vec<[f32; CELL_DIM]> {
+    let mut cells = Vec::new();
+    for k in 0..ticks {
+        let state = random_state(rng);
+        let applied = random_applied(rng);
+        let mut cell = [0.0; CELL_DIM];
+        cell[..STATE_DIM].copy_from_slice(&state);
+        cell[STATE_DIM..].copy_from_slice(&applied);
+        cells.push(cell);
+        let input = TickInput {
+            now_ns: c.last_now.map_or(0, |t| t + DT_NS),
+            state,
+            applied,
+            reference: Reference { position_rad: r_pos, velocity_rad_s: r_vel },
+        };
+        match c.step(&input) {
+            Ok(_) => {
+                c.learn();
+            }
+            Err(StepError::HistoryNotReady { .. }) => {}
+            Err(e) => panic!("tick {k}: {e}"),
+        }
+    }
+    cells
+}
+
+#[test]
+fn warm_up_bad_inputs_and_clock() {
+    let (cfg, w) = random_setup(4, 3, 16, 1);
+    let mut c = Nmpc::new(&cfg, &w).unwrap();
+    let r = vec![0.0; 9];
+    let mut input = TickInput {
+        now_ns: 0,
+        state: [0.0; STATE_DIM],
+        applied: [0.0, 0.0, 0.0, 1150.0],
+        reference: Reference { position_rad: &r, velocity_rad_s: &r },
+    };
+    for k in 0..c.warm_up_ticks() - 1 {
+        input.now_ns = k as u64 * DT_NS;
+        assert!(matches!(c.step(&input), Err(StepError::HistoryNotReady { need: 5, .. })));
+    }
+    input.now_ns += DT_NS;
+    assert!(c.step(&input).is_ok());
+    let short = vec![0.0; 8];
+    let bad = TickInput { reference: Reference { position_rad: &short, velocity_rad_s: &r }, ..input };
+    assert!(matches!(c.step(&bad), Err(StepError::ReferenceLength { expected: 9, got: 8, .. })));
+    let mut nan = input;
+    nan.state[4] = f32::NAN;
+    assert_eq!(c.step(&nan).unwrap_err(), StepError::NonFiniteInput { field: "state", index: 4 });
+    let mut inf_ref = r.clone();
+    inf_ref[2] = f32::INFINITY;
+    let bad = TickInput { reference: Reference { position_rad: &r, velocity_rad_s: &inf_ref }, ..input };
+    assert!(matches!(c.step(&bad), Err(StepError::NonFiniteInput { index: 2, .. })));
+    let mut back = input;
+    back.now_ns -= 1;
+    assert!(matches!(c.step(&back), Err(StepError::ClockBackwards { .. })));
+    assert!(c.solve().is_err(), "no solve without a prepared tick");
+    // prefill makes a fresh controller ready at once.
+    let mut c = Nmpc::new(&cfg, &w).unwrap();
+    c.prefill([0.0; STATE_DIM], [0.0, 0.0, 0.0, 1150.0]).unwrap();
+    assert!(c.step(&input).is_ok());
+}
+
+#[test]
+fn model_mismatch_names_the_field() {
+    let (mut cfg, w) = random_setup(4, 3, 16, 1);
+    cfg.model.horizon = 4;
+    let e = Nmpc::new(&cfg, &w).unwrap_err().to_string();
+    assert!(e.contains("horizon") && e.contains("ssmp.json"), "{e}");
+    let (mut cfg, w) = random_setup(4, 3, 16, 1);
+    cfg.gears.rpm[2] = 1950.0;
+    let e = Nmpc::new(&cfg, &w).unwrap_err().to_string();
+    assert!(e.contains("gears.rpm[2]"), "{e}");
+}
+
+/// f64 cost of valve sequence `v` (physical, `3N`) at `rpm`, through the reference models.
+fn reference_cost(
+    w: &SsmpWeights,
+    rh: Option<&RefH>,
+    cfg: &ControllerConfig,
+    cells: &[[f32; CELL_DIM]],
+    v: &[f64],
+    rpm: f32,
+    r_pos: &[f32],
+    r_vel: &[f32],
+) -> f64 {
+    let (h, n) = (cfg.model.history_len, cfg.model.horizon);
+    let window = &cells[cells.len() - h..];
+    let cells_n: Vec<Vec<f64>> = window.iter().map(|c| reference::norm_cell(w, c)).collect();
+    let f = reference::features(w, &cells_n);
+    let mut u = Vec::new();
+    for i in 0..n {
+        for k in 0..JOINTS {
+            u.push(v[i * JOINTS + k]);
+        }
+        u.push(f64::from(rpm));
+    }
+    let lo = |c: usize| f64::from(w.meta.input_min[c]);
+    let span = |c: usize| f64::from(w.meta.input_max[c]) - lo(c);
+    let u_n: Vec<f64> = u.iter().enumerate().map(|(i, &x)| (x - lo(9 + i % 4)) / span(9 + i % 4)).collect();
+    let mut z = reference::g(w, &f, &u_n);
+    if let Some(rh) = rh {
+        let mut x = vec![0.0; rh.inp];
+        x[..u_n.len()].copy_from_slice(&u_n);
+        let off = crate::align::pad16(4 * n);
+        for (k, c) in cells_n.iter().enumerate() {
+            x[off + k * CELL_DIM..off + (k + 1) * CELL_DIM].copy_from_slice(c);
+        }
+        let (_, _, hz) = rh.forward(&x);
+        for (a, b) in z.iter_mut().zip(&hz) {
+            *a += b;
+        }
+    }
+    let y_prev = &cells[cells.len() - 2];
+    let y_now = &cells[cells.len() - 1];
+    let nc = &cfg.nmpc;
+    let mut j = 0.0;
+    let mut prev = [f64::from(y_now[0]), f64::from(y_now[1]), f64::from(y_now[2])];
+    for i in 0..n {
+        let mut y = [0.0; 3];
+        for k in 0..JOINTS {
+            let idx = i * JOINTS + k;
+            let (mn, mx) = (f64::from(w.meta.output_min[idx]), f64::from(w.meta.output_max[idx]));
+            y[k] = f64::from(y_prev[k]) + z[idx] * (mx - mn) + mn;
+            let vel = (y[k] - prev[k]) / 0.02;
+            j += f64::from(nc.position_weight[k]) * (f64::from(r_pos[idx]) - y[k]).powi(2);
+            j += f64::from(nc.velocity_weight[k]) * (f64::from(r_vel[idx]) - vel).powi(2);
+        }
+        prev = y;
+        j += f64::from(nc.engine_weight_per_krpm2) * (f64::from(rpm) * 1e-3).powi(2);
+    }
+    j
+}
+
+#[test]
+fn cost_gradient_matches_central_differences() {
+    for (h, n, j, with_h) in [(20, 10, 128, true), (10, 5, 64, true), (6, 4, 32, false)] {
+        for isa in Isa::available() {
+            let (mut cfg, w) = random_setup(h, n, j, 7);
+            cfg.online.enabled = with_h;
+            cfg.simd = match isa.kind() {
+                crate::kernels::IsaKind::Avx512 => crate::config::SimdChoice::Avx512,
+                crate::kernels::IsaKind::Avx2 => crate::config::SimdChoice::Avx2,
+                crate::kernels::IsaKind::Portable => crate::config::SimdChoice::Portable,
+            };
+            let mut c = Nmpc::new(&cfg, &w).unwrap();
+            assert_eq!(c.isa(), isa);
+            let mut rng = SplitMix64::new(99);
+            let r_pos: Vec<f32> = (0..3 * n).map(|_| rng.symmetric(1.0)).collect();
+            let r_vel: Vec<f32> = (0..3 * n).map(|_| rng.symmetric(0.5)).collect();
+            // Train H for a while so it is not at its initial weights.
+            let mut cells = drive(&mut c, &mut rng, h + n + 30, &r_pos, &r_vel);
+            let state = random_state(&mut rng);
+            let applied = random_applied(&mut rng);
+            let mut cell = [0.0; CELL_DIM];
+            cell[..STATE_DIM].copy_from_slice(&state);
+            cell[STATE_DIM..].copy_from_slice(&applied);
+            cells.push(cell);
+            let input = TickInput {
+                now_ns: 10_000 * DT_NS,
+                state,
+                applied,
+                reference: Reference { position_rad: &r_pos, velocity_rad_s: &r_vel },
+            };
+            c.prepare(&input).unwrap();
+            let rh = with_h.then(|| RefH::from_model(c.online()));
+            let v: Vec<f32> = (0..3 * n).map(|_| rng.symmetric(0.9)).collect();
+            let mut g = vec![0.0f32; 3 * n];
+            let j32 = c.cost_gradient(&v, Gear::Medium, &mut g).unwrap();
+            let v64: Vec<f64> = v.iter().map(|&x| f64::from(x)).collect();
+            let rpm = cfg.gears.rpm[1];
+            let j64 = reference_cost(&w, rh.as_ref(), &cfg, &cells, &v64, rpm, &r_pos, &r_vel);
+            assert!((f64::from(j32) - j64).abs() < 1e-4 * j64, "{isa:?} J {j32} vs {j64}");
+            let eps = 1e-6;
+            let fd: Vec<f64> = (0..3 * n)
+                .map(|i| {
+                    let mut p = v64.clone();
+                    p[i] += eps;
+                    let jp = reference_cost(&w, rh.as_ref(), &cfg, &cells, &p, rpm, &r_pos, &r_vel);
+                    p[i] -= 2.0 * eps;
+                    let jm = reference_cost(&w, rh.as_ref(), &cfg, &cells, &p, rpm, &r_pos, &r_vel);
+                    (jp - jm) / (2.0 * eps)
+                })
+                .collect();
+            let an: Vec<f64> = g.iter().map(|&x| f64::from(x)).collect();
+            let err = reference::rel_err(&an, &fd);
+            assert!(err < 1e-5, "{isa:?} h{h} N{n} j{j} H={with_h}: cost gradient rel err {err}");
+            // And against f32 differences of the runtime's own cost. Without kink filtering
+            // (G's own check filters them) a step that crosses a ReLU kink costs a few 1e-3.
+            let e32 = 1e-2f32;
+            let mut tmp = vec![0.0f32; 3 * n];
+            let fd32: Vec<f64> = (0..3 * n)
+                .map(|i| {
+                    let mut p = v.clone();
+                    p[i] += e32;
+                    let jp = c.cost_gradient(&p, Gear::Medium, &mut tmp).unwrap();
+                    p[i] -= 2.0 * e32;
+                    let jm = c.cost_gradient(&p, Gear::Medium, &mut tmp).unwrap();
+                    f64::from(jp - jm) / f64::from(2.0 * e32)
+                })
+                .collect();
+            let err32 = reference::rel_err(&an, &fd32);
+            assert!(err32 < 5e-3, "{isa:?} h{h} N{n} j{j}: f32 FD rel err {err32}");
+        }
+    }
+}
+
+#[test]
+fn residual_samples_are_actual_change_minus_offline_prediction() {
+    let (h, n, j) = (5, 3, 16);
+    let (cfg, w) = random_setup(h, n, j, 3);
+    let mut c = Nmpc::new(&cfg, &w).unwrap();
+    let mut rng = SplitMix64::new(4);
+    let r = vec![0.0; 3 * n];
+    let cells = drive(&mut c, &mut rng, h + 1 + n + 4, &r, &r);
+    // Ticks 0..h are warm-up; the first prepared tick is h, its sample appears at h + N.
+    let prepared = cells.len() - h;
+    assert_eq!(c.online().samples(), prepared - n);
+    // The newest sample is about tick s = T - 1 - N.
+    let t = cells.len() - 1;
+    let s = t - n;
+    let window = &cells[s + 1 - h..=s];
+    let applied: Vec<f32> = (0..n).flat_map(|i| cells[s + 1 + i][STATE_DIM..].to_vec()).collect();
+    let offline = reference::predict(&w, window, &applied);
+    let (x, target) = c.online().sample(0).unwrap();
+    for i in 0..n {
+        for k in 0..JOINTS {
+            let idx = i * JOINTS + k;
+            let actual = f64::from(cells[s + 1 + i][k] - cells[s - 1][k]);
+            let span = f64::from(w.meta.output_max[idx] - w.meta.output_min[idx]);
+            let want = (actual - offline[idx]) / span;
+            assert!((f64::from(target[idx]) - want).abs() < 1e-5, "target[{idx}] {} vs {want}", target[idx]);
+        }
+    }
+    // Its input: the applied inputs (normalised), then the window.
+    let u_n = reference::norm_future(&w, &applied);
+    for (i, &u) in u_n.iter().enumerate() {
+        assert!((f64::from(x[i]) - u).abs() < 1e-6);
+    }
+    let off = c.online().history_offset();
+    let cell0 = reference::norm_cell(&w, &window[0]);
+    for (k, &v) in cell0.iter().enumerate() {
+        assert!((f64::from(x[off + k]) - v).abs() < 1e-6);
+    }
+    // start_task empties the ring; samples come back N ticks later.
+    c.start_task();
+    assert_eq!(c.online().samples(), 0);
+    drive(&mut c, &mut rng, n, &r, &r);
+    assert_eq!(c.online().samples(), 0);
+    drive(&mut c, &mut rng, 1, &r, &r);
+    assert_eq!(c.online().samples(), 1);
+}
+
+#[test]
+fn gd_reduces_cost_stays_in_the_box_and_reports_status() {
+    let (h, n, j) = (10, 5, 64);
+    let (mut cfg, w) = random_setup(h, n, j, 5);
+    cfg.nmpc.valve_min = [-0.3, -1.0, -0.5];
+    cfg.nmpc.valve_max = [0.4, 1.0, 0.2];
+    cfg.nmpc.step_size = 50.0;
+    cfg.nmpc.error_threshold_rad = 0.0;
+    let mut c = Nmpc::new(&cfg, &w).unwrap();
+    let mut rng = SplitMix64::new(6);
+    let r_pos: Vec<f32> = (0..3 * n).map(|i| if i % 3 == 1 { 2.0 } else { -2.0 }).collect();
+    let r_vel = vec![0.0; 3 * n];
+    drive(&mut c, &mut rng, h + 1, &r_pos, &r_vel);
+    let sol = *c.solution().unwrap();
+    assert_eq!(sol.status.iterations, 30);
+    assert_eq!(sol.status.termination, Termination::IterationLimit);
+    assert!(sol.status.final_cost <= sol.status.initial_cost, "{:?}", sol.status);
+    for (k, &v) in sol.command.valves.iter().enumerate() {
+        assert!((cfg.nmpc.valve_min[k]..=cfg.nmpc.valve_max[k]).contains(&v), "valve {k} = {v}");
+    }
+    for (i, &v) in c.sequence().iter().enumerate() {
+        let k = i % INPUT_DIM;
+        if k < JOINTS {
+            assert!((cfg.nmpc.valve_min[k]..=cfg.nmpc.valve_max[k]).contains(&v));
+        } else {
+            assert_eq!(v, sol.command.engine_rpm);
+        }
+    }
+    // Mean vs first element.
+    let seq = c.sequence().to_vec();
+    let mean0: f32 = (0..n).map(|i| seq[i * INPUT_DIM]).sum::<f32>() / n as f32;
+    assert!((sol.command.valves[0] - mean0).abs() < 1e-6);
+    let mut first = cfg.clone();
+    first.nmpc.output = OutputRule::First;
+    let mut c2 = Nmpc::new(&first, &w).unwrap();
+    drive(&mut c2, &mut SplitMix64::new(6), h + 1, &r_pos, &r_vel);
+    assert_eq!(c2.solution().unwrap().command.valves[0], c2.sequence()[0]);
+    // A loose tolerance converges early.
+    let mut loose = cfg.clone();
+    loose.nmpc.tolerance = 1.0;
+    let mut c3 = Nmpc::new(&loose, &w).unwrap();
+    drive(&mut c3, &mut SplitMix64::new(6), h + 1, &r_pos, &r_vel);
+    let st = c3.solution().unwrap().status;
+    assert_eq!((st.iterations, st.termination), (1, Termination::Converged));
+}
+
+#[test]
+fn adaptive_step_shrinks_near_the_reference() {
+    // With the reference exactly at the measured angles, eq. 12 scales the step by |R - Y| = 0
+    // and the sequence stays at zero.
+    let (h, n, j) = (4, 3, 16);
+    let (mut cfg, w) = random_setup(h, n, j, 8);
+    cfg.nmpc.error_threshold_rad = 0.1;
+    let mut c = Nmpc::new(&cfg, &w).unwrap();
+    let state = [0.3, -0.2, 0.1, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0];
+    let r_pos: Vec<f32> = (0..3 * n).map(|i| state[i % 3]).collect();
+    let r_vel = vec![0.0; 3 * n];
+    c.prefill(state, [0.0, 0.0, 0.0, 1150.0]).unwrap();
+    let input = TickInput {
+        now_ns: 0,
+        state,
+        applied: [0.0, 0.0, 0.0, 1150.0],
+        reference: Reference { position_rad: &r_pos, velocity_rad_s: &r_vel },
+    };
+    let sol = *c.step(&input).unwrap();
+    assert_eq!(sol.command.valves, [0.0; 3]);
+    assert_eq!(sol.status.termination, Termination::Converged);
+}
+
+/// A hand-made model whose joints move by `k (relu(u + w) - relu(w - u))` per step, `w` the
+/// normalised engine speed: more motion per valve opening at a higher gear, none at `u = 0`.
+fn gear_model(n: usize) -> (ControllerConfig, SsmpWeights) {
+    let h = 1;
+    let j = 2 * JOINTS * n;
+    let mut meta = ModelMeta::new(h, n, j, 20);
+    meta.output_min = vec![-1.0; JOINTS * n];
+    meta.output_max = vec![1.0; JOINTS * n];
+    let mut w = SsmpWeights::random(meta, 0);
+    for t in [&mut w.lstm_w_ih, &mut w.lstm_w_hh, &mut w.lstm_b_ih, &mut w.lstm_b_hh, &mut w.g1_w, &mut w.g1_b, &mut w.g2_w, &mut w.g2_b, &mut w.g3_w, &mut w.g3_b] {
+        t.fill(0.0);
+    }
+    let ld = j + INPUT_DIM * n;
+    let k_step = 0.02f32; // rad per step at full flow
+    for i in 0..n {
+        for q in 0..JOINTS {
+            let a = 2 * (i * JOINTS + q);
+            let (cu, cw) = (j + i * INPUT_DIM + q, j + i * INPUT_DIM + 3);
+            // Normalised: u = 2 u_n - 1, w = w_n.  A = u + w, B = w - u.
+            w.g1_w[a * ld + cu] = 2.0;
+            w.g1_w[a * ld + cw] = 1.0;
+            w.g1_b[a] = -1.0;
+            w.g1_w[(a + 1) * ld + cu] = -2.0;
+            w.g1_w[(a + 1) * ld + cw] = 1.0;
+            w.g1_b[a + 1] = 1.0;
+            w.g2_w[a * j + a] = 1.0;
+            w.g2_w[(a + 1) * j + a + 1] = 1.0;
+            // Output (normalised over [-1, 1]): dq = 2 z - 1, so z = 0.5 + dq / 2.
+            for later in i..n {
+                let o = later * JOINTS + q;
+                w.g3_w[o * j + a] = 0.5 * k_step;
+                w.g3_w[o * j + a + 1] = -0.5 * k_step;
+            }
+        }
+    }
+    w.g3_b.fill(0.5);
+    let mut cfg = ControllerConfig::for_dims(h, n, j);
+    cfg.online.enabled = false;
+    cfg.nmpc.velocity_weight = [0.0; JOINTS];
+    cfg.nmpc.engine_weight_per_krpm2 = 1e-4;
+    cfg.nmpc.step_size = 20.0;
+    (cfg, w)
+}
+
+fn gear_tick(c: &mut Nmpc, now_ns: u64, q: [f32; 3], target: [f32; 3]) -> Solution {
+    let n = c.dims().1;
+    let r_pos: Vec<f32> = (0..3 * n).map(|i| target[i % 3]).collect();
+    let r_vel = vec![0.0; 3 * n];
+    let state = [q[0], q[1], q[2], 0.0, 0.0, 0.0, 0.0, 0.0, 0.0];
+    let input = TickInput {
+        now_ns,
+        state,
+        applied: [0.0, 0.0, 0.0, 1150.0],
+        reference: Reference { position_rad: &r_pos, velocity_rad_s: &r_vel },
+    };
+    *c.step(&input).unwrap()
+}
+
+#[test]
+fn gear_high_when_far_low_at_rest_and_cooldown_respected() {
+    for search in [GearSearch::AfterGd, GearSearch::PerGear] {
+        let (mut cfg, w) = gear_model(4);
+        cfg.nmpc.gear_search = search;
+        let mut c = Nmpc::new(&cfg, &w).unwrap();
+        let q = [0.1, 0.2, -1.0];
+        c.prefill([q[0], q[1], q[2], 0.0, 0.0, 0.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 1150.0]).unwrap();
+        // At rest on the target: lowest gear.
+        let s = gear_tick(&mut c, 0, q, q);
+        assert_eq!(s.command.gear, Gear::Low, "{search:?} {:?}", s.status);
+        assert!(!s.status.gear_changed);
+        // Far from it: the highest gear, at once (no change has happened yet).
+        let far = [1.1, 1.2, 0.0];
+        let s = gear_tick(&mut c, DT_NS, q, far);
+        assert_eq!(s.command.gear, Gear::High, "{search:?} {:?}", s.status);
+        assert!(s.status.gear_changed);
+        assert_eq!(s.command.engine_rpm, 1750.0);
+        let costs = s.status.gear_costs.map(Option::unwrap);
+        assert!(costs[2] < costs[1] && costs[1] < costs[0], "{costs:?}");
+        // Back at rest within the cooldown: stays high.
+        for k in 2..50 {
+            let s = gear_tick(&mut c, k * DT_NS, q, q);
+            assert_eq!(s.command.gear, Gear::High, "tick {k}");
+            assert!(s.status.cooldown_active);
+            assert_eq!(s.status.gear_costs[0], None);
+        }
+        // One second after the change: low again.
+        let s = gear_tick(&mut c, DT_NS + 1_000_000_000, q, q);
+        assert_eq!(s.command.gear, Gear::Low, "{search:?}");
+        assert!(s.status.gear_changed && !s.status.cooldown_active);
+        // start_task resets the gear state.
+        c.start_task();
+        assert_eq!(c.gear(), Gear::Low);
+    }
+}
+
+#[test]
+fn gear_margin_suppresses_small_gains() {
+    let (mut cfg, w) = gear_model(4);
+    cfg.nmpc.gear_switch_margin = 0.9;
+    let mut c = Nmpc::new(&cfg, &w).unwrap();
+    let q = [0.0; 3];
+    c.prefill([0.0; STATE_DIM], [0.0, 0.0, 0.0, 1150.0]).unwrap();
+    let s = gear_tick(&mut c, 0, q, [0.05, 0.05, 0.05]);
+    assert_eq!(s.command.gear, Gear::Low, "{:?}", s.status);
+}
+
+#[test]
+fn warm_start_starts_from_the_shifted_solution() {
+    let (mut cfg, w) = gear_model(4);
+    cfg.nmpc.warm_start = true;
+    cfg.nmpc.max_iterations = 3;
+    let mut c = Nmpc::new(&cfg, &w).unwrap();
+    let q = [0.0; 3];
+    c.prefill([0.0; STATE_DIM], [0.0, 0.0, 0.0, 1150.0]).unwrap();
+    let s1 = gear_tick(&mut c, 0, q, [0.3, -0.3, 0.3]);
+    assert!(!s1.status.warm_started);
+    let s2 = gear_tick(&mut c, DT_NS, q, [0.3, -0.3, 0.3]);
+    assert!(s2.status.warm_started);
+    assert!(s2.status.initial_cost < s1.status.initial_cost, "{:?} vs {:?}", s2.status, s1.status);
+    c.start_task();
+    let s3 = gear_tick(&mut c, 2 * DT_NS, q, [0.3, -0.3, 0.3]);
+    assert!(!s3.status.warm_started);
+}
+
+#[test]
+fn online_model_learns_a_constant_disturbance() {
+    // The "machine" is the offline model plus a constant drift of the boom: after some ticks
+    // H's batch loss falls well below its initial level.
+    let (h, n, j) = (4, 3, 16);
+    let (mut cfg, w) = random_setup(h, n, j, 21);
+    cfg.online = OnlineConfig {
+        learning_rate: 0.05,
+        batch_selection: BatchSelection::Latest,
+        ..OnlineConfig::with_learning_rate(0.05)
+    };
+    let mut c = Nmpc::new(&cfg, &w).unwrap();
+    let model = Ssmp::new(&w, Isa::detect());
+    let mut ws = crate::model::SsmpWorkspace::new(&model);
+    let mut rng = SplitMix64::new(22);
+    let r = vec![0.0; 3 * n];
+    let mut cells: Vec<[f32; CELL_DIM]> = Vec::new();
+    let mut q_hist: Vec<[f32; 3]> = Vec::new();
+    let mut first_loss = None;
+    let mut last_loss = f32::NAN;
+    for k in 0..400u64 {
+        // Next state from the model's own one-step prediction plus the drift.
+        let applied = [rng.symmetric(0.5), rng.symmetric(0.5), rng.symmetric(0.5), 1450.0];
+        let q = if cells.len() > h {
+            let window = &cells[cells.len() - h..];
+            let mut u = vec![0.0; INPUT_DIM * n];
+            for i in 0..n {
+                u[i * INPUT_DIM..(i + 1) * INPUT_DIM].copy_from_slice(&applied);
+            }
+            let mut dq = vec![0.0; 3 * n];
+            model.predict(window, &u, &mut ws, &mut dq);
+            let prev = q_hist[q_hist.len() - 2];
+            [prev[0] + dq[0], prev[1] + dq[1] + 0.01, prev[2] + dq[2]]
+        } else {
+            [0.0; 3]
+        };
+        let q = q.map(|v| v.clamp(-0.9, 0.9));
+        q_hist.push(q);
+        let state = [q[0], q[1], q[2], 0.0, 0.0, 0.0, 0.0, 0.0, 0.0];
+        let mut cell = [0.0; CELL_DIM];
+        cell[..STATE_DIM].copy_from_slice(&state);
+        cell[STATE_DIM..].copy_from_slice(&applied);
+        cells.push(cell);
+        let input = TickInput { now_ns: k * DT_NS, state, applied, reference: Reference { position_rad: &r, velocity_rad_s: &r } };
+        if c.prepare(&input).is_ok() {
+            let st = c.learn();
+            if st.outcome == crate::online::TrainOutcome::Trained {
+                first_loss.get_or_insert(st.loss_first);
+                last_loss = st.loss_last;
+            }
+        }
+    }
+    let first = first_loss.expect("trained");
+    assert!(last_loss < 0.2 * first, "loss {first} -> {last_loss}");
+}
