@@ -675,6 +675,9 @@ pub struct EngineConfig {
     pub torque_curve_n_m: Vec<f64>,
     /// Accessory load: fan, alternator, pilot pump (N·m).
     pub accessory_torque_n_m: f64,
+    /// The engine's own friction and pumping losses (N·m): what slows it when the governor
+    /// cuts fuel.
+    pub friction_torque_n_m: f64,
 }
 
 impl EngineConfig {
@@ -717,6 +720,13 @@ impl EngineConfig {
             p,
             "accessory_torque_n_m",
             self.accessory_torque_n_m,
+            0.0,
+            500.0,
+        )?;
+        range(
+            p,
+            "friction_torque_n_m",
+            self.friction_torque_n_m,
             0.0,
             500.0,
         )?;

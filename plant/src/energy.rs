@@ -10,7 +10,6 @@
 /// Flows and powers of one step, as the integrator computed them (internal).
 pub(crate) struct StepFlows<'a> {
     pub(crate) ps: f64,
-    pub(crate) p_tank: f64,
     pub(crate) pr: &'a [[f64; 2]; 3],
     pub(crate) q_pump: f64,
     pub(crate) q_relief: f64,
@@ -108,15 +107,13 @@ impl EnergyAccount {
         self.unloading_j += s.ps * s.q_unloading * dt;
         self.relief_volume_m3 += s.q_relief * dt;
         self.nominal_volume_m3 += s.nominal_flow * dt;
-        let _ = s.p_tank;
         for k in 0..3 {
             let [pa, pb] = s.pr[k];
-            let p2 = [pa, pb];
-            for c in 0..2 {
-                self.meter_in_j += (s.ps - p2[c]) * s.evals_q_p[k][c] * dt;
-                self.meter_out_j += p2[c] * s.evals_q_t[k][c] * dt;
-                self.makeup_j += p2[c] * s.evals_q_m[k][c] * dt;
-                self.compression_j += p2[c] * s.cap[k][c] * (p2[c] - s.p_old[k][c]) * dt;
+            for (c, &pc) in [pa, pb].iter().enumerate() {
+                self.meter_in_j += (s.ps - pc) * s.evals_q_p[k][c] * dt;
+                self.meter_out_j += pc * s.evals_q_t[k][c] * dt;
+                self.makeup_j += pc * s.evals_q_m[k][c] * dt;
+                self.compression_j += pc * s.cap[k][c] * (pc - s.p_old[k][c]) * dt;
             }
             if k == 0 && s.swing_relief_internal {
                 self.line_relief_j +=

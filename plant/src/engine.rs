@@ -23,6 +23,7 @@ pub(crate) struct Engine {
     slew: f64,
     curve_w: Vec<f64>,
     curve_t: Vec<f64>,
+    /// Accessories plus engine friction (N·m).
     accessory: f64,
     /// Speed (rad/s).
     pub(crate) omega: f64,
@@ -48,11 +49,11 @@ impl Engine {
                 .map(|r| r * RPM_TO_RAD_S)
                 .collect(),
             curve_t: c.torque_curve_n_m.clone(),
-            accessory: c.accessory_torque_n_m,
+            accessory: c.accessory_torque_n_m + c.friction_torque_n_m,
             omega: initial_rpm * RPM_TO_RAD_S,
             setpoint: initial_rpm * RPM_TO_RAD_S,
-            integral: c.accessory_torque_n_m,
-            torque: c.accessory_torque_n_m,
+            integral: c.accessory_torque_n_m + c.friction_torque_n_m,
+            torque: c.accessory_torque_n_m + c.friction_torque_n_m,
         }
     }
 
@@ -120,6 +121,7 @@ mod tests {
             torque_curve_rpm: vec![700.0, 1400.0, 2200.0],
             torque_curve_n_m: vec![450.0, 770.0, 200.0],
             accessory_torque_n_m: 40.0,
+            friction_torque_n_m: 80.0,
         }
     }
 

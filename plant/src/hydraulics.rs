@@ -159,7 +159,7 @@ mod tests {
     #[test]
     fn orifice_derivative_matches_finite_difference() {
         let o = orifice();
-        for dp in [-3e6, -2e5, -1e3, 0.0, 5e4, 2e5, 1e6, 3e7] {
+        for dp in [-3e6_f64, -2e5, -1e3, 0.0, 5e4, 2e5, 1e6, 3e7] {
             let h = 1.0 + dp.abs() * 1e-7;
             let (_, d) = o.flow(1e-4, dp);
             let fd = (o.flow(1e-4, dp + h).0 - o.flow(1e-4, dp - h).0) / (2.0 * h);

@@ -765,7 +765,6 @@ impl Physics {
             dt,
             &crate::energy::StepFlows {
                 ps,
-                p_tank: p.p_tank,
                 pr: &pr,
                 q_pump,
                 q_relief: q_rv,
