@@ -1,1 +1,284 @@
-fn main() {}
+//! Per-phase timing of one NMPC tick for the four configurations of the paper's table
+//! "Computational Duration", one thread, fixed random weights.
+//!
+//! ```text
+//! cargo run --release -p controller --bin nmpc-bench -- --json [--ticks 1000] [--warmup 200]
+//!     [--simd auto|avx512|avx2|portable] [--study warm-start]
+//! ```
+//!
+//! Default output: one JSON line per configuration with the keys of the issue (`h, j, N,
+//! predict_ms_median, predict_ms_p99, online_ms_median, ..., tick_ms_p99`) plus the
+//! dense-equivalent FLOP count of each phase and the GFLOP/s at the median. Phases: `predict`
+//! = [`Nmpc::prepare`] (new cell, LSTM over h cells, history terms of G and H, the residual
+//! sample's G forward); `nmpc` = [`Nmpc::solve`] (30 GD iterations, gear costs, command);
+//! `online` = [`Nmpc::learn`] (10 SGD loops, batch 16); `tick` = all three.
+//!
+//! `--study warm-start` instead prints, per configuration, the cost reached by cold and warm
+//! starts after 1..30 iterations on the same closed-loop tick sequence.
+
+use std::time::Instant;
+
+use anyhow::{Context, Result, bail};
+use controller::config::{ControllerConfig, SimdChoice};
+use controller::model::{ModelMeta, SsmpWeights};
+use controller::nmpc::{Nmpc, Reference, TickInput};
+use controller::rng::SplitMix64;
+
+const CONFIGS: [(usize, usize, usize); 4] = [(20, 128, 10), (20, 64, 10), (10, 128, 5), (10, 64, 5)];
+
+struct Args {
+    json: bool,
+    ticks: usize,
+    warmup: usize,
+    simd: SimdChoice,
+    study: Option<String>,
+}
+
+fn parse_args() -> Result<Args> {
+    let mut a = Args { json: false, ticks: 1000, warmup: 200, simd: SimdChoice::Auto, study: None };
+    let mut it = std::env::args().skip(1);
+    while let Some(arg) = it.next() {
+        match arg.as_str() {
+            "--json" => a.json = true,
+            "--ticks" => a.ticks = it.next().context("--ticks needs a value")?.parse()?,
+            "--warmup" => a.warmup = it.next().context("--warmup needs a value")?.parse()?,
+            "--simd" => {
+                a.simd = match it.next().context("--simd needs a value")?.as_str() {
+                    "auto" => SimdChoice::Auto,
+                    "avx512" => SimdChoice::Avx512,
+                    "avx2" => SimdChoice::Avx2,
+                    "portable" => SimdChoice::Portable,
+                    other => bail!("unknown --simd {other}"),
+                }
+            }
+            "--study" => a.study = Some(it.next().context("--study needs a value")?),
+            other => bail!("unknown argument {other}"),
+        }
+    }
+    if a.ticks == 0 {
+        bail!("--ticks must be positive");
+    }
+    Ok(a)
+}
+
+/// Dense-equivalent FLOPs (multiply and add counted separately) of the three phases.
+fn flops(h: usize, j: usize, n: usize, cfg: &ControllerConfig) -> (f64, f64, f64) {
+    let (h, j, n) = (h as f64, j as f64, n as f64);
+    let hid = cfg.online.hidden as f64;
+    let b = cfg.online.batch as f64;
+    let loops = f64::from(cfg.online.loops_per_tick);
+    let iters = f64::from(cfg.nmpc.max_iterations);
+    let (nu, no, nh) = (4.0 * n, 3.0 * n, 13.0 * h);
+    let g_fwd = 2.0 * (j * nu + j * j + no * j);
+    let h_fwd = 2.0 * (hid * nu + hid * hid + no * hid);
+    let predict = 2.0 * 4.0 * j * j * (h - 1.0) + 2.0 * 4.0 * j * 13.0 + 2.0 * j * j + g_fwd + 2.0 * hid * nh;
+    // Forward and backward of G and H per iteration, the final forward, two gear evaluations.
+    let nmpc = iters * 2.0 * (g_fwd + h_fwd) + 3.0 * (g_fwd + h_fwd);
+    let inp = nu + nh;
+    let per_loop = 3.0 * 2.0 * hid * hid * b + 3.0 * 2.0 * no * hid * b + 2.0 * hid * b * b;
+    let online = 2.0 * b * b * inp + 2.0 * 2.0 * hid * inp * b + loops * per_loop;
+    (predict, online, nmpc)
+}
+
+fn percentile(sorted: &[f64], p: f64) -> f64 {
+    let idx = ((sorted.len() - 1) as f64 * p).round() as usize;
+    sorted[idx]
+}
+
+fn setup(h: usize, j: usize, n: usize, simd: SimdChoice) -> Result<(ControllerConfig, SsmpWeights)> {
+    let mut cfg = ControllerConfig::for_dims(h, n, j);
+    cfg.simd = simd;
+    cfg.nmpc.max_iterations = 30;
+    cfg.nmpc.tolerance = 0.0;
+    cfg.online.loops_per_tick = 10;
+    cfg.online.batch = 16;
+    let w = SsmpWeights::random(ModelMeta::new(h, n, j, cfg.period_ms), 2024);
+    Ok((cfg, w))
+}
+
+/// A smooth synthetic excursion of the three joints, the same for every run.
+fn measurement(k: usize, rng: &mut SplitMix64) -> ([f32; 9], [f32; 4]) {
+    let t = k as f32 * 0.02;
+    let mut x = [0.0f32; 9];
+    for q in 0..3 {
+        let w = 0.7 + 0.3 * q as f32;
+        x[q] = 0.5 * (w * t).sin();
+        x[3 + q] = 0.5 * w * (w * t).cos();
+        x[6 + q] = -0.5 * w * w * (w * t).sin();
+    }
+    let u = [rng.symmetric(0.8), rng.symmetric(0.8), rng.symmetric(0.8), 1450.0];
+    (x, u)
+}
+
+fn bench(h: usize, j: usize, n: usize, args: &Args) -> Result<String> {
+    let (cfg, w) = setup(h, j, n, args.simd)?;
+    let mut c = Nmpc::new(&cfg, &w)?;
+    let r_pos: Vec<f32> = (0..3 * n).map(|i| [0.6, 0.4, -0.3][i % 3]).collect();
+    let r_vel = vec![0.0f32; 3 * n];
+    let mut rng = SplitMix64::new(7);
+    let total = args.warmup + args.ticks;
+    let mut times = [Vec::with_capacity(total), Vec::with_capacity(total), Vec::with_capacity(total), Vec::with_capacity(total)];
+    let mut iterations = 0u64;
+    let mut trained = 0u64;
+    let mut last = None;
+    for k in 0..total {
+        let (state, applied) = measurement(k, &mut rng);
+        let input = TickInput {
+            now_ns: k as u64 * 20_000_000,
+            state,
+            applied,
+            reference: Reference { position_rad: &r_pos, velocity_rad_s: &r_vel },
+        };
+        let t0 = Instant::now();
+        let ready = c.prepare(&input).is_ok();
+        let t1 = Instant::now();
+        if !ready {
+            continue;
+        }
+        let sol = *c.solve()?;
+        let t2 = Instant::now();
+        let st = c.learn();
+        let t3 = Instant::now();
+        if k >= args.warmup {
+            let d = |a: Instant, b: Instant| (b - a).as_secs_f64() * 1e3;
+            times[0].push(d(t0, t1));
+            times[1].push(d(t1, t2));
+            times[2].push(d(t2, t3));
+            times[3].push(d(t0, t3));
+            iterations += u64::from(sol.status.iterations);
+            trained += u64::from(st.outcome == controller::online::TrainOutcome::Trained);
+            last = Some(sol);
+        }
+    }
+    if trained != args.ticks as u64 {
+        bail!("online model trained on {trained} of {} ticks (warm-up too short?)", args.ticks);
+    }
+    let stats: Vec<(f64, f64)> = times
+        .iter_mut()
+        .map(|v| {
+            v.sort_by(f64::total_cmp);
+            (percentile(v, 0.5), percentile(v, 0.99))
+        })
+        .collect();
+    let (fp, fo, fn_) = flops(h, j, n, &cfg);
+    let gf = |f: f64, ms: f64| f / (ms * 1e-3) / 1e9;
+    let sol = last.context("no solution")?;
+    Ok(format!(
+        concat!(
+            "{{\"h\":{},\"j\":{},\"N\":{},",
+            "\"predict_ms_median\":{:.4},\"predict_ms_p99\":{:.4},",
+            "\"online_ms_median\":{:.4},\"online_ms_p99\":{:.4},",
+            "\"nmpc_ms_median\":{:.4},\"nmpc_ms_p99\":{:.4},",
+            "\"tick_ms_median\":{:.4},\"tick_ms_p99\":{:.4},",
+            "\"predict_mflop\":{:.3},\"online_mflop\":{:.3},\"nmpc_mflop\":{:.3},",
+            "\"predict_gflops\":{:.1},\"online_gflops\":{:.1},\"nmpc_gflops\":{:.1},",
+            "\"gd_iterations_mean\":{:.1},\"ticks\":{},\"simd\":\"{:?}\",\"final_cost\":{:.4}}}"
+        ),
+        h,
+        j,
+        n,
+        stats[0].0,
+        stats[0].1,
+        stats[2].0,
+        stats[2].1,
+        stats[1].0,
+        stats[1].1,
+        stats[3].0,
+        stats[3].1,
+        fp / 1e6,
+        fo / 1e6,
+        fn_ / 1e6,
+        gf(fp, stats[0].0),
+        gf(fo, stats[2].0),
+        gf(fn_, stats[1].0),
+        iterations as f64 / args.ticks as f64,
+        args.ticks,
+        c.isa().kind(),
+        sol.status.final_cost,
+    ))
+}
+
+/// Cold versus warm start on the same tick sequence: the cost after `k` iterations, averaged
+/// over the measured ticks, for k = 1, 2, 5, 10, 20, 30; and the mean iterations the warm
+/// start needs to reach the cold start's 30-iteration cost.
+fn warm_start_study(h: usize, j: usize, n: usize, args: &Args) -> Result<String> {
+    let ks = [1u32, 2, 5, 10, 20, 30];
+    let mut cost = [[0.0f64; 6]; 2];
+    let mut reach = 0.0f64;
+    let mut reach_count = 0usize;
+    let (cfg, w) = setup(h, j, n, args.simd)?;
+    // One controller per (start, iteration budget), all fed the same measurements; the
+    // measured machine follows the commands of the cold 30-iteration controller.
+    let mut make = |warm: bool, iters: u32| -> Result<Nmpc> {
+        let mut c = cfg.clone();
+        c.nmpc.warm_start = warm;
+        c.nmpc.max_iterations = iters;
+        Ok(Nmpc::new(&c, &w)?)
+    };
+    let mut ctrls: Vec<(usize, usize, Nmpc)> = Vec::new();
+    for (wi, warm) in [false, true].into_iter().enumerate() {
+        for (ki, &k) in ks.iter().enumerate() {
+            ctrls.push((wi, ki, make(warm, k)?));
+        }
+    }
+    let r_pos: Vec<f32> = (0..3 * n).map(|i| [0.6, 0.4, -0.3][i % 3]).collect();
+    let r_vel = vec![0.0f32; 3 * n];
+    let mut rng = SplitMix64::new(7);
+    let ticks = args.ticks.min(300);
+    let mut measured = 0usize;
+    for k in 0..args.warmup.min(100) + ticks {
+        let (state, applied) = measurement(k, &mut rng);
+        let input = TickInput {
+            now_ns: k as u64 * 20_000_000,
+            state,
+            applied,
+            reference: Reference { position_rad: &r_pos, velocity_rad_s: &r_vel },
+        };
+        let mut row = [[f64::NAN; 6]; 2];
+        for (wi, ki, c) in &mut ctrls {
+            if let Ok(sol) = c.step(&input) {
+                row[*wi][*ki] = f64::from(sol.status.final_cost);
+            }
+            c.learn();
+        }
+        if row[0][5].is_nan() || k < args.warmup.min(100) {
+            continue;
+        }
+        measured += 1;
+        for wi in 0..2 {
+            for ki in 0..6 {
+                cost[wi][ki] += row[wi][ki];
+            }
+        }
+        if let Some(ki) = (0..6).find(|&ki| row[1][ki] <= row[0][5]) {
+            reach += f64::from(ks[ki]);
+            reach_count += 1;
+        }
+    }
+    let m = measured.max(1) as f64;
+    let fmt = |v: &[f64; 6]| v.iter().map(|x| format!("{:.5}", x / m)).collect::<Vec<_>>().join(",");
+    Ok(format!(
+        "{{\"study\":\"warm-start\",\"h\":{h},\"j\":{j},\"N\":{n},\"iterations\":[1,2,5,10,20,30],\"cold_cost\":[{}],\"warm_cost\":[{}],\"warm_iterations_to_cold30\":{:.2},\"warm_reached_cold30_fraction\":{:.3},\"ticks\":{measured}}}",
+        fmt(&cost[0]),
+        fmt(&cost[1]),
+        if reach_count > 0 { reach / reach_count as f64 } else { f64::NAN },
+        reach_count as f64 / m,
+    ))
+}
+
+fn main() -> Result<()> {
+    let args = parse_args()?;
+    for &(h, j, n) in &CONFIGS {
+        let line = match args.study.as_deref() {
+            None => bench(h, j, n, &args)?,
+            Some("warm-start") => warm_start_study(h, j, n, &args)?,
+            Some(other) => bail!("unknown study {other}"),
+        };
+        if args.json {
+            println!("{line}");
+        } else {
+            println!("h={h} j={j} N={n}: {line}");
+        }
+    }
+    Ok(())
+}
