@@ -1,0 +1,516 @@
+//! The MCAP writer thread, fed by a bounded queue of the core's `Copy` records.
+//!
+//! The producer side, [`LogSink::log`], is a `try_send` into a preallocated queue: it never
+//! blocks and never allocates; a full queue drops the record and counts it. The thread owns
+//! the file: it encodes each record as JSON, writes it to its channel, and closes the current
+//! chunk at least every `chunk_period_ms` of wall time (and whenever it passes
+//! [`CHUNK_SIZE_BYTES`]), then flushes and `fdatasync`s, so a crash or a power cut loses at
+//! most that period. [`LogWriter::finish`] writes the summary section, which makes the file
+//! indexed; a killed process leaves a file without one that linear readers (the mcap CLI's
+//! `cat`, [`super::reader`], Foxglove after `mcap recover`) read up to the last closed chunk.
+
+use std::collections::BTreeMap;
+use std::fs::File;
+use std::io::{self, BufWriter, Seek, SeekFrom, Write};
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::mpsc::{self, RecvTimeoutError, SyncSender, TrySendError};
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
+
+use mcap::records::{MessageHeader, Metadata};
+
+use super::{json, schema};
+use crate::config::Compression;
+use crate::error::GatewayError;
+use crate::record::Record;
+
+/// A chunk is also closed when its uncompressed size passes this.
+pub const CHUNK_SIZE_BYTES: u64 = 4 << 20;
+
+/// Profile string of the MCAP header (none of the registered profiles applies).
+pub const PROFILE: &str = "";
+
+/// Library string of the MCAP header; [`super::reader`] recognises our files by it.
+pub const LIBRARY_PREFIX: &str = "excavator-nmpc-gateway";
+
+/// What to write where.
+#[derive(Debug, Clone)]
+pub struct LogOptions {
+    /// The file to create (parent directories are created).
+    pub path: PathBuf,
+    /// Chunk compression.
+    pub compression: Compression,
+    /// A chunk is closed at least this often, ms (1..=1000).
+    pub chunk_period_ms: u32,
+    /// Records the queue holds.
+    pub queue_records: usize,
+    /// Bus names by bus index, for `/can/<name>/…`.
+    pub bus_names: Vec<String>,
+    /// Added to every record's monotonic `t_ns` to give the MCAP `log_time` in UNIX ns, so
+    /// Foxglove shows wall-clock time ([`crate::clock::Clock::unix_ns`] of 0).
+    pub unix_offset_ns: u64,
+    /// Metadata records written at the start (name → key/value map): config text, model
+    /// hash, version, git commit, command line.
+    pub metadata: Vec<(String, BTreeMap<String, String>)>,
+}
+
+/// What a finished log holds.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct LogSummary {
+    /// The file.
+    pub path: PathBuf,
+    /// Messages written per topic.
+    pub messages: BTreeMap<String, u64>,
+    /// Records dropped because the queue was full.
+    pub dropped_queue_full: u64,
+    /// Records not written because of a write error (after the first one).
+    pub dropped_write_error: u64,
+    /// Chunks closed by the period timer or the size limit.
+    pub chunks: u64,
+    /// File size, bytes.
+    pub bytes: u64,
+    /// The first write error, if any.
+    pub error: Option<String>,
+}
+
+impl LogSummary {
+    /// Total messages.
+    #[must_use]
+    pub fn total_messages(&self) -> u64 {
+        self.messages.values().sum()
+    }
+}
+
+enum Msg {
+    Record(Record),
+    Finish(Vec<(String, BTreeMap<String, String>)>),
+}
+
+/// The producer handle: cheap to clone, usable from the real-time thread.
+#[derive(Clone)]
+pub struct LogSink {
+    tx: SyncSender<Msg>,
+    dropped: Arc<AtomicU64>,
+}
+
+impl core::fmt::Debug for LogSink {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        f.debug_struct("LogSink")
+            .field("dropped", &self.dropped())
+            .finish()
+    }
+}
+
+impl LogSink {
+    /// Queues a record without blocking or allocating; `false` if the queue was full (or
+    /// the writer has stopped) and the record was dropped (counted).
+    pub fn log(&self, r: &Record) -> bool {
+        match self.tx.try_send(Msg::Record(*r)) {
+            Ok(()) => true,
+            Err(TrySendError::Full(_) | TrySendError::Disconnected(_)) => {
+                self.dropped.fetch_add(1, Ordering::Relaxed);
+                false
+            }
+        }
+    }
+
+    /// Records dropped so far.
+    #[must_use]
+    pub fn dropped(&self) -> u64 {
+        self.dropped.load(Ordering::Relaxed)
+    }
+}
+
+/// The running writer.
+pub struct LogWriter {
+    sink: LogSink,
+    thread: Option<JoinHandle<LogSummary>>,
+    path: PathBuf,
+}
+
+impl core::fmt::Debug for LogWriter {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        f.debug_struct("LogWriter")
+            .field("path", &self.path)
+            .finish_non_exhaustive()
+    }
+}
+
+/// The file, with `flush` meaning "on disk": buffer out, then `fdatasync`.
+struct DurableFile {
+    inner: BufWriter<File>,
+}
+
+impl Write for DurableFile {
+    fn write(&mut self, buf: &[u8]) -> io::Result<usize> {
+        self.inner.write(buf)
+    }
+
+    fn flush(&mut self) -> io::Result<()> {
+        self.inner.flush()?;
+        self.inner.get_ref().sync_data()
+    }
+}
+
+impl Seek for DurableFile {
+    fn seek(&mut self, pos: SeekFrom) -> io::Result<u64> {
+        self.inner.seek(pos)
+    }
+}
+
+fn mcap_err(path: &Path, e: mcap::McapError) -> GatewayError {
+    GatewayError::Io(io::Error::other(format!("MCAP {}: {e}", path.display())))
+}
+
+/// Channel ids of one file.
+struct Channels {
+    rx: Vec<u16>,
+    tx: Vec<u16>,
+    events: Vec<u16>,
+    state: u16,
+    reference: u16,
+    command: u16,
+    nmpc: u16,
+    safety: u16,
+    link: u16,
+    task: u16,
+    /// Topic by channel id, for the summary.
+    topics: BTreeMap<u16, String>,
+}
+
+fn register(w: &mut mcap::Writer<DurableFile>, buses: &[String]) -> mcap::McapResult<Channels> {
+    let mut sid = BTreeMap::new();
+    for name in [
+        schema::names::CAN_FRAME,
+        schema::names::BUS_EVENT,
+        schema::names::STATE,
+        schema::names::REFERENCE,
+        schema::names::COMMAND,
+        schema::names::NMPC,
+        schema::names::SAFETY,
+        schema::names::LINK,
+        schema::names::TASK,
+    ] {
+        let s = schema::schema(name).map_or_else(String::new, |v| v.to_string());
+        sid.insert(name, w.add_schema(name, "jsonschema", s.as_bytes())?);
+    }
+    let mut topics = BTreeMap::new();
+    let mut chan = |w: &mut mcap::Writer<DurableFile>, schema: &str, topic: String| {
+        let id = w.add_channel(sid[schema], &topic, "json", &BTreeMap::new())?;
+        topics.insert(id, topic);
+        Ok::<u16, mcap::McapError>(id)
+    };
+    let (mut rx, mut tx, mut events) = (Vec::new(), Vec::new(), Vec::new());
+    for b in buses {
+        rx.push(chan(w, schema::names::CAN_FRAME, format!("/can/{b}/rx"))?);
+        tx.push(chan(w, schema::names::CAN_FRAME, format!("/can/{b}/tx"))?);
+        events.push(chan(w, schema::names::BUS_EVENT, format!("/can/{b}/events"))?);
+    }
+    let state = chan(w, schema::names::STATE, "/state".into())?;
+    let reference = chan(w, schema::names::REFERENCE, "/reference".into())?;
+    let command = chan(w, schema::names::COMMAND, "/command".into())?;
+    let nmpc = chan(w, schema::names::NMPC, "/nmpc".into())?;
+    let safety = chan(w, schema::names::SAFETY, "/safety".into())?;
+    let link = chan(w, schema::names::LINK, "/udp/link".into())?;
+    let task = chan(w, schema::names::TASK, "/task".into())?;
+    Ok(Channels {
+        rx,
+        tx,
+        events,
+        state,
+        reference,
+        command,
+        nmpc,
+        safety,
+        link,
+        task,
+        topics,
+    })
+}
+
+/// The writer thread's state.
+struct Worker {
+    w: mcap::Writer<DurableFile>,
+    ch: Channels,
+    buses: Vec<String>,
+    offset_ns: u64,
+    seq: BTreeMap<u16, u32>,
+    buf: String,
+    summary: LogSummary,
+    failed: bool,
+}
+
+impl Worker {
+    fn encode(&mut self, r: &Record) -> Option<(u16, u64, u64)> {
+        self.buf.clear();
+        let bus = |b: u8, v: &[u16]| v.get(usize::from(b)).copied();
+        let name = |b: u8| {
+            self.buses
+                .get(usize::from(b))
+                .map_or("unknown", String::as_str)
+        };
+        let t = r.t_ns();
+        let mut publish = t;
+        let ch = match r {
+            Record::CanRx(c) => {
+                publish = c.kernel_ts_ns.unwrap_or(t);
+                json::can(&mut self.buf, c, name(c.bus));
+                bus(c.bus, &self.ch.rx)?
+            }
+            Record::CanTx(c) => {
+                json::can(&mut self.buf, c, name(c.bus));
+                bus(c.bus, &self.ch.tx)?
+            }
+            Record::Bus(b) => {
+                json::bus(&mut self.buf, b, name(b.bus));
+                bus(b.bus, &self.ch.events)?
+            }
+            Record::State(s) => {
+                json::state(&mut self.buf, s);
+                self.ch.state
+            }
+            Record::Reference(s) => {
+                json::reference(&mut self.buf, s);
+                self.ch.reference
+            }
+            Record::Command(s) => {
+                json::command(&mut self.buf, s);
+                self.ch.command
+            }
+            Record::Nmpc(s) => {
+                json::nmpc(&mut self.buf, s);
+                self.ch.nmpc
+            }
+            Record::Safety(s) => {
+                json::safety(&mut self.buf, s);
+                self.ch.safety
+            }
+            Record::Link(s) => {
+                json::link(&mut self.buf, s);
+                self.ch.link
+            }
+            Record::Task(s) => {
+                json::task(&mut self.buf, s);
+                self.ch.task
+            }
+        };
+        Some((
+            ch,
+            self.offset_ns.saturating_add(t),
+            self.offset_ns.saturating_add(publish),
+        ))
+    }
+
+    fn fail(&mut self, what: &str, e: &dyn core::fmt::Display) {
+        if !self.failed {
+            tracing::error!(path = %self.summary.path.display(), "MCAP {what} failed: {e}; logging stops, the control loop goes on");
+            self.summary.error = Some(format!("{what}: {e}"));
+            self.failed = true;
+        }
+    }
+
+    fn write(&mut self, r: &Record) {
+        if self.failed {
+            self.summary.dropped_write_error += 1;
+            return;
+        }
+        let Some((channel_id, log_time, publish_time)) = self.encode(r) else {
+            // A bus index with no name: the shell's bus list and the core disagree.
+            self.summary.dropped_write_error += 1;
+            return;
+        };
+        let seq = self.seq.entry(channel_id).or_insert(0);
+        *seq = seq.wrapping_add(1);
+        let header = MessageHeader {
+            channel_id,
+            sequence: *seq,
+            log_time,
+            publish_time,
+        };
+        match self
+            .w
+            .write_to_known_channel(&header, self.buf.as_bytes())
+        {
+            Ok(()) => {
+                let topic = self.ch.topics.get(&channel_id).cloned().unwrap_or_default();
+                *self.summary.messages.entry(topic).or_insert(0) += 1;
+            }
+            Err(e) => self.fail("write", &e),
+        }
+    }
+
+    fn close_chunk(&mut self) {
+        if self.failed {
+            return;
+        }
+        match self.w.flush() {
+            Ok(()) => self.summary.chunks += 1,
+            Err(e) => self.fail("chunk flush", &e),
+        }
+    }
+
+    fn run(mut self, rx: mpsc::Receiver<Msg>, period: Duration) -> LogSummary {
+        let mut open_since: Option<Instant> = None;
+        let finish_meta = loop {
+            let timeout = open_since.map_or(Duration::from_secs(3600), |t| {
+                period.saturating_sub(t.elapsed())
+            });
+            match rx.recv_timeout(timeout) {
+                Ok(Msg::Record(r)) => {
+                    self.write(&r);
+                    let since = *open_since.get_or_insert_with(Instant::now);
+                    if since.elapsed() >= period {
+                        self.close_chunk();
+                        open_since = None;
+                    }
+                }
+                Ok(Msg::Finish(meta)) => break meta,
+                Err(RecvTimeoutError::Timeout) => {
+                    if open_since.take().is_some() {
+                        self.close_chunk();
+                    }
+                }
+                Err(RecvTimeoutError::Disconnected) => break Vec::new(),
+            }
+        };
+        // Drain what is still queued (the sink may outlive the Finish request briefly).
+        while let Ok(Msg::Record(r)) = rx.try_recv() {
+            self.write(&r);
+        }
+        if !self.failed {
+            for (name, metadata) in finish_meta {
+                if let Err(e) = self.w.write_metadata(&Metadata { name, metadata }) {
+                    self.fail("metadata", &e);
+                    break;
+                }
+            }
+        }
+        if !self.failed {
+            if let Err(e) = self.w.finish() {
+                self.fail("finish", &e);
+            }
+        }
+        // Make the summary section durable too.
+        let _ = self.w.flush();
+        drop(self.w);
+        self.summary.bytes = std::fs::metadata(&self.summary.path).map_or(0, |m| m.len());
+        self.summary
+    }
+}
+
+impl LogWriter {
+    /// Creates the file, writes the header, schemas, channels and start metadata
+    /// synchronously (so a bad path fails here, before the loop starts), then starts the
+    /// thread.
+    ///
+    /// # Errors
+    /// [`GatewayError::Io`] naming the file.
+    pub fn create(opts: LogOptions) -> Result<Self, GatewayError> {
+        let path = opts.path.clone();
+        let io_err = |e: io::Error| crate::transport::context(path.display(), e);
+        if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+            std::fs::create_dir_all(dir).map_err(io_err)?;
+        }
+        let file = File::create(&path).map_err(io_err)?;
+        let compression = match opts.compression {
+            Compression::Zstd => Some(mcap::Compression::Zstd),
+            Compression::Lz4 => Some(mcap::Compression::Lz4),
+            Compression::None => None,
+        };
+        let mut w = mcap::WriteOptions::new()
+            .compression(compression)
+            .profile(PROFILE)
+            .library(format!("{LIBRARY_PREFIX}/{}", env!("CARGO_PKG_VERSION")))
+            .chunk_size(Some(CHUNK_SIZE_BYTES))
+            // Compress in the writer thread itself: no worker threads competing with the
+            // control loop for the two cores.
+            .compression_threads(0)
+            .create(DurableFile {
+                inner: BufWriter::with_capacity(256 << 10, file),
+            })
+            .map_err(|e| mcap_err(&path, e))?;
+        let ch = register(&mut w, &opts.bus_names).map_err(|e| mcap_err(&path, e))?;
+        for (name, metadata) in &opts.metadata {
+            w.write_metadata(&Metadata {
+                name: name.clone(),
+                metadata: metadata.clone(),
+            })
+            .map_err(|e| mcap_err(&path, e))?;
+        }
+        w.flush().map_err(|e| mcap_err(&path, e))?;
+        let (tx, rx) = mpsc::sync_channel(opts.queue_records.max(1));
+        let worker = Worker {
+            w,
+            ch,
+            buses: opts.bus_names.clone(),
+            offset_ns: opts.unix_offset_ns,
+            seq: BTreeMap::new(),
+            buf: String::with_capacity(4096),
+            summary: LogSummary {
+                path: path.clone(),
+                ..LogSummary::default()
+            },
+            failed: false,
+        };
+        let period = Duration::from_millis(u64::from(opts.chunk_period_ms.clamp(1, 1000)));
+        let thread = std::thread::Builder::new()
+            .name("mcap-writer".into())
+            .spawn(move || worker.run(rx, period))
+            .map_err(io_err)?;
+        Ok(Self {
+            sink: LogSink {
+                tx,
+                dropped: Arc::new(AtomicU64::new(0)),
+            },
+            thread: Some(thread),
+            path,
+        })
+    }
+
+    /// A producer handle.
+    #[must_use]
+    pub fn sink(&self) -> LogSink {
+        self.sink.clone()
+    }
+
+    /// The file.
+    #[must_use]
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    /// Writes what is queued, then `metadata` (e.g. the counters at exit), the summary
+    /// section, and closes the file. Blocks until the thread is done.
+    ///
+    /// # Errors
+    /// [`GatewayError::Io`] if the thread panicked.
+    pub fn finish(
+        mut self,
+        metadata: Vec<(String, BTreeMap<String, String>)>,
+    ) -> Result<LogSummary, GatewayError> {
+        let dropped = self.sink.dropped();
+        let _ = self.sink.tx.send(Msg::Finish(metadata));
+        let thread = self.thread.take();
+        drop(self);
+        let mut s = thread
+            .map(JoinHandle::join)
+            .transpose()
+            .map_err(|_| GatewayError::Io(io::Error::other("MCAP writer thread panicked")))?
+            .unwrap_or_default();
+        s.dropped_queue_full = dropped;
+        Ok(s)
+    }
+}
+
+impl Drop for LogWriter {
+    fn drop(&mut self) {
+        // Without finish(): the sink's sender drops with self; the thread sees the queue
+        // disconnect once every clone is gone and writes the summary then.
+        if let Some(t) = self.thread.take() {
+            let _ = self.sink.tx.send(Msg::Finish(Vec::new()));
+            let _ = t.join();
+        }
+    }
+}
