@@ -311,6 +311,9 @@ mod tests {
         let e = load_key(Path::new("/nonexistent/link.key")).unwrap_err();
         assert!(matches!(e, GatewayError::Key { .. }), "{e}");
         let e = load_key(&std::env::temp_dir()).unwrap_err().to_string();
-        assert!(e.contains("regular file") || e.contains("permissions"), "{e}");
+        assert!(
+            e.contains("regular file") || e.contains("permissions"),
+            "{e}"
+        );
     }
 }

@@ -341,7 +341,8 @@ pub fn safety(out: &mut String, r: &SafetyRecord) {
             o.str("event", "reset_requested");
         }
         SafetyEvent::ResetRejected { blocking } => {
-            o.str("event", "reset_rejected").str("fault", blocking.name());
+            o.str("event", "reset_rejected")
+                .str("fault", blocking.name());
         }
         SafetyEvent::ReArmed => {
             o.str("event", "re_armed");
@@ -457,7 +458,18 @@ mod tests {
     fn numbers_round_trip_and_nan_is_null() {
         let mut s = String::new();
         let mut o = Obj::new(&mut s);
-        o.f64s("v", &[1.0, -0.1, 1e-300, f64::NAN, f64::INFINITY, 123456789.0, 1e20]);
+        o.f64s(
+            "v",
+            &[
+                1.0,
+                -0.1,
+                1e-300,
+                f64::NAN,
+                f64::INFINITY,
+                123456789.0,
+                1e20,
+            ],
+        );
         o.end();
         let v = parse(&s);
         let a = v["v"].as_array().unwrap();
@@ -527,7 +539,10 @@ mod tests {
         assert_eq!(v["mode"], "run");
         assert_eq!(v["q_rad"][2], -1.5);
         assert!(v["engine_rpm_measured"].is_null());
-        assert_eq!(v["fault_names"], serde_json::json!(["link_loss", "bus_off"]));
+        assert_eq!(
+            v["fault_names"],
+            serde_json::json!(["link_loss", "bus_off"])
+        );
         s.clear();
         safety(
             &mut s,

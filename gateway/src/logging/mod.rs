@@ -58,7 +58,12 @@ pub fn build_metadata() -> (String, BTreeMap<String, String>) {
     );
     m.insert(
         "profile".into(),
-        if cfg!(debug_assertions) { "debug" } else { "release" }.into(),
+        if cfg!(debug_assertions) {
+            "debug"
+        } else {
+            "release"
+        }
+        .into(),
     );
     ("build".into(), m)
 }

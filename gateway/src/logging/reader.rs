@@ -121,9 +121,13 @@ impl LogReader {
     pub fn open(path: &Path) -> Result<Self, GatewayError> {
         let mut f = File::open(path).map_err(|e| crate::transport::context(path.display(), e))?;
         let mut magic = [0u8; 8];
-        let n = read_full(&mut f, &mut magic).map_err(|e| crate::transport::context(path.display(), e))?;
+        let n = read_full(&mut f, &mut magic)
+            .map_err(|e| crate::transport::context(path.display(), e))?;
         if n < 8 || magic != MAGIC {
-            return Err(invalid(path, "not an MCAP file (no MCAP magic at the start)"));
+            return Err(invalid(
+                path,
+                "not an MCAP file (no MCAP magic at the start)",
+            ));
         }
         let mut r = Self {
             path: path.to_path_buf(),
@@ -193,7 +197,10 @@ impl LogReader {
     /// The metadata record `name`, if seen.
     #[must_use]
     pub fn metadata_named(&self, name: &str) -> Option<&BTreeMap<String, String>> {
-        self.metadata.iter().find(|(n, _)| n == name).map(|(_, m)| m)
+        self.metadata
+            .iter()
+            .find(|(n, _)| n == name)
+            .map(|(_, m)| m)
     }
 
     /// `true` once the file's footer was read (the writer finished it).
@@ -224,7 +231,9 @@ impl LogReader {
                         match self.file.read(buf) {
                             Ok(n) => break n,
                             Err(e) if e.kind() == io::ErrorKind::Interrupted => {}
-                            Err(e) => return Err(crate::transport::context(self.path.display(), e)),
+                            Err(e) => {
+                                return Err(crate::transport::context(self.path.display(), e));
+                            }
                         }
                     };
                     self.reader.notify_read(n);
@@ -242,7 +251,8 @@ impl LogReader {
                             Step::Other
                         }
                         McapRecord::Channel(c) => {
-                            let schema = self.schemas.get(&c.schema_id).cloned().unwrap_or_default();
+                            let schema =
+                                self.schemas.get(&c.schema_id).cloned().unwrap_or_default();
                             self.channels.insert(c.id, (c.topic, schema));
                             Step::Other
                         }
@@ -261,7 +271,13 @@ impl LogReader {
                                 .map(|(t, _)| t.clone())
                                 .unwrap_or_default();
                             let body: Value = serde_json::from_slice(&data).map_err(|e| {
-                                invalid(&self.path, format!("message {} on {topic} is not JSON: {e}", self.messages))
+                                invalid(
+                                    &self.path,
+                                    format!(
+                                        "message {} on {topic} is not JSON: {e}",
+                                        self.messages
+                                    ),
+                                )
                             })?;
                             Step::Message(LogMessage {
                                 topic,
@@ -353,7 +369,10 @@ impl Iterator for Ticks {
             let bad = |what: &str| {
                 Some(Err(invalid(
                     &self.reader.path,
-                    format!("{what} message {} does not match its schema: {}", self.reader.messages, m.body),
+                    format!(
+                        "{what} message {} does not match its schema: {}",
+                        self.reader.messages, m.body
+                    ),
                 )))
             };
             match m.topic.as_str() {

@@ -289,7 +289,9 @@ pub fn schema(name: &str) -> Option<Value> {
 /// A description of the first mismatch.
 pub fn check(schema: &Value, msg: &Value) -> Result<(), String> {
     let obj = msg.as_object().ok_or("message is not an object")?;
-    let props = schema["properties"].as_object().ok_or("schema has no properties")?;
+    let props = schema["properties"]
+        .as_object()
+        .ok_or("schema has no properties")?;
     for r in schema["required"].as_array().into_iter().flatten() {
         let r = r.as_str().unwrap_or_default();
         if !obj.contains_key(r) {

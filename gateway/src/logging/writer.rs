@@ -206,7 +206,11 @@ fn register(w: &mut mcap::Writer<DurableFile>, buses: &[String]) -> mcap::McapRe
     for b in buses {
         rx.push(chan(w, schema::names::CAN_FRAME, format!("/can/{b}/rx"))?);
         tx.push(chan(w, schema::names::CAN_FRAME, format!("/can/{b}/tx"))?);
-        events.push(chan(w, schema::names::BUS_EVENT, format!("/can/{b}/events"))?);
+        events.push(chan(
+            w,
+            schema::names::BUS_EVENT,
+            format!("/can/{b}/events"),
+        )?);
     }
     let state = chan(w, schema::names::STATE, "/state".into())?;
     let reference = chan(w, schema::names::REFERENCE, "/reference".into())?;
@@ -329,10 +333,7 @@ impl Worker {
             log_time,
             publish_time,
         };
-        match self
-            .w
-            .write_to_known_channel(&header, self.buf.as_bytes())
-        {
+        match self.w.write_to_known_channel(&header, self.buf.as_bytes()) {
             Ok(()) => {
                 let topic = self.ch.topics.get(&channel_id).cloned().unwrap_or_default();
                 *self.summary.messages.entry(topic).or_insert(0) += 1;

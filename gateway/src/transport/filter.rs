@@ -362,7 +362,10 @@ mod tests {
         );
         assert!(classify_error(CAN_ERR_ACK, &d0).contains(BusCondition::TxFailed));
         assert!(classify_error(CAN_ERR_PROT, &d0).contains(BusCondition::BusError));
-        assert_eq!(BusCondition::Down.bus_event(), Some(crate::record::BusEvent::BusOff));
+        assert_eq!(
+            BusCondition::Down.bus_event(),
+            Some(crate::record::BusEvent::BusOff)
+        );
         assert_eq!(BusCondition::BusError.bus_event(), None);
         assert!(classify_error(CAN_ERR_LOSTARB, &d0).is_empty());
         assert!(classify_error(0x8000, &d0).is_empty());

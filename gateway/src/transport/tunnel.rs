@@ -20,7 +20,8 @@ use super::{RxEvent, context};
 use crate::error::GatewayError;
 
 /// Most frames one cannelloni datagram can hold: (1472 − 5) / 5 for empty frames.
-const MAX_FRAMES_PER_DATAGRAM: usize = (UDP_PAYLOAD_SIZE - tunnel::HEADER_LEN) / tunnel::FRAME_HEADER_LEN;
+const MAX_FRAMES_PER_DATAGRAM: usize =
+    (UDP_PAYLOAD_SIZE - tunnel::HEADER_LEN) / tunnel::FRAME_HEADER_LEN;
 
 /// Counters of the tunnel's own failure modes.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
