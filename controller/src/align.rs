@@ -22,7 +22,10 @@ impl AlignedBuf {
     /// A buffer of `len` zeros (the allocation is rounded up to whole cache lines).
     #[must_use]
     pub fn zeros(len: usize) -> Self {
-        Self { lines: vec![Line([0.0; 16]); len.div_ceil(16)], len }
+        Self {
+            lines: vec![Line([0.0; 16]); len.div_ceil(16)],
+            len,
+        }
     }
 
     /// A buffer holding a copy of `data`.

@@ -103,7 +103,8 @@ impl SimdChoice {
             Self::Avx2 => IsaKind::Avx2,
             Self::Portable => IsaKind::Portable,
         };
-        Isa::new(kind).ok_or_else(|| Error::config("controller.simd", self, "not supported by this CPU"))
+        Isa::new(kind)
+            .ok_or_else(|| Error::config("controller.simd", self, "not supported by this CPU"))
     }
 }
 
@@ -179,7 +180,10 @@ impl ModelConfig {
     /// `(weights, metadata)` resolved against `base_dir`.
     #[must_use]
     pub fn paths_in(&self, base_dir: &Path) -> (PathBuf, PathBuf) {
-        (base_dir.join(&self.weights_path), base_dir.join(&self.metadata_path))
+        (
+            base_dir.join(&self.weights_path),
+            base_dir.join(&self.metadata_path),
+        )
     }
 }
 
@@ -197,7 +201,11 @@ pub struct GearConfig {
 
 impl Default for GearConfig {
     fn default() -> Self {
-        Self { rpm: [1150.0, 1450.0, 1750.0], cooldown_ms: 1000, initial: Gear::Low }
+        Self {
+            rpm: [1150.0, 1450.0, 1750.0],
+            cooldown_ms: 1000,
+            initial: Gear::Low,
+        }
     }
 }
 
@@ -398,10 +406,19 @@ pub struct PidConfig {
 }
 
 fn check(ok: bool, field: &str, value: impl core::fmt::Debug, rule: &str) -> Result<(), Error> {
-    if ok { Ok(()) } else { Err(Error::config(format!("controller.{field}"), value, rule)) }
+    if ok {
+        Ok(())
+    } else {
+        Err(Error::config(format!("controller.{field}"), value, rule))
+    }
 }
 
-fn check_each(vals: &[f32], field: &str, ok: impl Fn(f32) -> bool, rule: &str) -> Result<(), Error> {
+fn check_each(
+    vals: &[f32],
+    field: &str,
+    ok: impl Fn(f32) -> bool,
+    rule: &str,
+) -> Result<(), Error> {
     for (i, &v) in vals.iter().enumerate() {
         check(ok(v), &format!("{field}[{i}]"), v, rule)?;
     }
@@ -409,8 +426,18 @@ fn check_each(vals: &[f32], field: &str, ok: impl Fn(f32) -> bool, rule: &str) -
 }
 
 fn check_box(lo: &[f32; JOINTS], hi: &[f32; JOINTS], table: &str) -> Result<(), Error> {
-    check_each(lo, &format!("{table}.valve_min"), |v| (-1.0..=0.0).contains(&v), "must be in [-1, 0]")?;
-    check_each(hi, &format!("{table}.valve_max"), |v| (0.0..=1.0).contains(&v), "must be in [0, 1]")
+    check_each(
+        lo,
+        &format!("{table}.valve_min"),
+        |v| (-1.0..=0.0).contains(&v),
+        "must be in [-1, 0]",
+    )?;
+    check_each(
+        hi,
+        &format!("{table}.valve_max"),
+        |v| (0.0..=1.0).contains(&v),
+        "must be in [0, 1]",
+    )
 }
 
 impl ControllerConfig {
@@ -419,33 +446,93 @@ impl ControllerConfig {
     /// # Errors
     /// [`Error::Config`] with the field path, the value and the rule.
     pub fn validate(&self) -> Result<(), Error> {
-        check((1..=1000).contains(&self.period_ms), "period_ms", self.period_ms, "must be in 1..=1000")?;
+        check(
+            (1..=1000).contains(&self.period_ms),
+            "period_ms",
+            self.period_ms,
+            "must be in 1..=1000",
+        )?;
         let m = &self.model;
-        check((1..=200).contains(&m.history_len), "model.history_len", m.history_len, "must be in 1..=200")?;
-        check((1..=100).contains(&m.horizon), "model.horizon", m.horizon, "must be in 1..=100")?;
-        check((1..=1024).contains(&m.hidden), "model.hidden", m.hidden, "must be in 1..=1024")?;
+        check(
+            (1..=200).contains(&m.history_len),
+            "model.history_len",
+            m.history_len,
+            "must be in 1..=200",
+        )?;
+        check(
+            (1..=100).contains(&m.horizon),
+            "model.horizon",
+            m.horizon,
+            "must be in 1..=100",
+        )?;
+        check(
+            (1..=1024).contains(&m.hidden),
+            "model.hidden",
+            m.hidden,
+            "must be in 1..=1024",
+        )?;
         let g = &self.gears;
-        check_each(&g.rpm, "gears.rpm", |v| (300.0..=4000.0).contains(&v), "must be in [300, 4000] rpm")?;
-        check(g.rpm[0] < g.rpm[1] && g.rpm[1] < g.rpm[2], "gears.rpm", g.rpm, "must increase low < medium < high")?;
-        check(g.cooldown_ms <= 60_000, "gears.cooldown_ms", g.cooldown_ms, "must be at most 60000")?;
+        check_each(
+            &g.rpm,
+            "gears.rpm",
+            |v| (300.0..=4000.0).contains(&v),
+            "must be in [300, 4000] rpm",
+        )?;
+        check(
+            g.rpm[0] < g.rpm[1] && g.rpm[1] < g.rpm[2],
+            "gears.rpm",
+            g.rpm,
+            "must increase low < medium < high",
+        )?;
+        check(
+            g.cooldown_ms <= 60_000,
+            "gears.cooldown_ms",
+            g.cooldown_ms,
+            "must be at most 60000",
+        )?;
         let n = &self.nmpc;
-        check((0.0..=1e6).contains(&n.step_size) && n.step_size > 0.0, "nmpc.step_size", n.step_size, "must be in (0, 1e6]")?;
+        check(
+            (0.0..=1e6).contains(&n.step_size) && n.step_size > 0.0,
+            "nmpc.step_size",
+            n.step_size,
+            "must be in (0, 1e6]",
+        )?;
         check(
             (0.0..=10.0).contains(&n.error_threshold_rad),
             "nmpc.error_threshold_rad",
             n.error_threshold_rad,
             "must be in [0, 10] rad",
         )?;
-        check_each(&n.position_weight, "nmpc.position_weight", |v| (0.0..=1e9).contains(&v), "must be in [0, 1e9]")?;
-        check_each(&n.velocity_weight, "nmpc.velocity_weight", |v| (0.0..=1e9).contains(&v), "must be in [0, 1e9]")?;
+        check_each(
+            &n.position_weight,
+            "nmpc.position_weight",
+            |v| (0.0..=1e9).contains(&v),
+            "must be in [0, 1e9]",
+        )?;
+        check_each(
+            &n.velocity_weight,
+            "nmpc.velocity_weight",
+            |v| (0.0..=1e9).contains(&v),
+            "must be in [0, 1e9]",
+        )?;
         check(
             (0.0..=1e9).contains(&n.engine_weight_per_krpm2),
             "nmpc.engine_weight_per_krpm2",
             n.engine_weight_per_krpm2,
             "must be in [0, 1e9]",
         )?;
-        check((1..=10_000).contains(&n.max_iterations), "nmpc.max_iterations", n.max_iterations, "must be in 1..=10000")?;
-        check((0.0..=1.0).contains(&n.tolerance), "nmpc.tolerance", n.tolerance, "must be in [0, 1]")?;
+        check(
+            (1..=10_000).contains(&n.max_iterations),
+            "nmpc.max_iterations",
+            n.max_iterations,
+            "must be in 1..=10000",
+        )?;
+        check(
+            (0.0..=1.0).contains(&n.tolerance),
+            "nmpc.tolerance",
+            n.tolerance,
+            "must be in [0, 1]",
+        )?;
         check(
             (0.0..=1.0).contains(&n.gear_switch_margin),
             "nmpc.gear_switch_margin",
@@ -454,20 +541,50 @@ impl ControllerConfig {
         )?;
         check_box(&n.valve_min, &n.valve_max, "nmpc")?;
         let o = &self.online;
-        check((0.0..=10.0).contains(&o.learning_rate), "online.learning_rate", o.learning_rate, "must be in [0, 10]")?;
+        check(
+            (0.0..=10.0).contains(&o.learning_rate),
+            "online.learning_rate",
+            o.learning_rate,
+            "must be in [0, 10]",
+        )?;
         if let Some(b) = o.bias_learning_rate {
-            check((0.0..=10.0).contains(&b), "online.bias_learning_rate", b, "must be in [0, 10]")?;
+            check(
+                (0.0..=10.0).contains(&b),
+                "online.bias_learning_rate",
+                b,
+                "must be in [0, 10]",
+            )?;
         }
-        check((1..=1024).contains(&o.hidden), "online.hidden", o.hidden, "must be in 1..=1024")?;
-        check((1..=1000).contains(&o.loops_per_tick), "online.loops_per_tick", o.loops_per_tick, "must be in 1..=1000")?;
-        check((1..=1024).contains(&o.batch), "online.batch", o.batch, "must be in 1..=1024")?;
+        check(
+            (1..=1024).contains(&o.hidden),
+            "online.hidden",
+            o.hidden,
+            "must be in 1..=1024",
+        )?;
+        check(
+            (1..=1000).contains(&o.loops_per_tick),
+            "online.loops_per_tick",
+            o.loops_per_tick,
+            "must be in 1..=1000",
+        )?;
+        check(
+            (1..=1024).contains(&o.batch),
+            "online.batch",
+            o.batch,
+            "must be in 1..=1024",
+        )?;
         check(
             (o.batch..=100_000).contains(&o.buffer_len),
             "online.buffer_len",
             o.buffer_len,
             "must be at least online.batch and at most 100000",
         )?;
-        check((0.0..=10.0).contains(&o.init_scale), "online.init_scale", o.init_scale, "must be in [0, 10]")?;
+        check(
+            (0.0..=10.0).contains(&o.init_scale),
+            "online.init_scale",
+            o.init_scale,
+            "must be in [0, 10]",
+        )?;
         match (&self.pid, self.mode) {
             (None, Mode::Pid) => check(false, "pid", "missing", "required when mode = \"pid\"")?,
             (Some(p), _) => {
@@ -475,9 +592,24 @@ impl ControllerConfig {
                 check_each(&p.kp, "pid.kp", gain, "must be in [0, 1e6]")?;
                 check_each(&p.ki, "pid.ki", gain, "must be in [0, 1e6]")?;
                 check_each(&p.kd, "pid.kd", gain, "must be in [0, 1e6]")?;
-                check_each(&p.dead_zone, "pid.dead_zone", |v| (0.0..=0.9).contains(&v), "must be in [0, 0.9]")?;
-                check_each(&p.dead_band_rad, "pid.dead_band_rad", |v| (0.0..=1.0).contains(&v), "must be in [0, 1] rad")?;
-                check_each(&p.integral_limit, "pid.integral_limit", |v| (0.0..=1.0).contains(&v), "must be in [0, 1]")?;
+                check_each(
+                    &p.dead_zone,
+                    "pid.dead_zone",
+                    |v| (0.0..=0.9).contains(&v),
+                    "must be in [0, 0.9]",
+                )?;
+                check_each(
+                    &p.dead_band_rad,
+                    "pid.dead_band_rad",
+                    |v| (0.0..=1.0).contains(&v),
+                    "must be in [0, 1] rad",
+                )?;
+                check_each(
+                    &p.integral_limit,
+                    "pid.integral_limit",
+                    |v| (0.0..=1.0).contains(&v),
+                    "must be in [0, 1]",
+                )?;
                 check_box(&p.valve_min, &p.valve_max, "pid")?;
             }
             (None, Mode::Nmpc) => {}
@@ -560,7 +692,8 @@ learning_rate = 0.01
         struct Doc {
             controller: ControllerConfig,
         }
-        let doc: Doc = toml::from_str(text).map_err(|e| Error::config("controller", "", e.to_string()))?;
+        let doc: Doc =
+            toml::from_str(text).map_err(|e| Error::config("controller", "", e.to_string()))?;
         doc.controller.validate()?;
         Ok(doc.controller)
     }
@@ -573,18 +706,32 @@ learning_rate = 0.01
         assert_eq!(c.online.batch, 16);
         assert_eq!(c.gears.rpm, [1150.0, 1450.0, 1750.0]);
         assert_eq!(c.online.bias_rate(), 0.01);
-        assert_eq!(c.model.paths_in(Path::new("/etc/x")).0, PathBuf::from("/etc/x/m.safetensors"));
+        assert_eq!(
+            c.model.paths_in(Path::new("/etc/x")).0,
+            PathBuf::from("/etc/x/m.safetensors")
+        );
     }
 
     #[test]
     fn rejects_unknown_keys_and_names_fields() {
-        let e = from_toml(&DOC.replace("step_size", "step_sise")).unwrap_err().to_string();
+        let e = from_toml(&DOC.replace("step_size", "step_sise"))
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("step_sise"), "{e}");
-        let e = from_toml(&DOC.replace("step_size = 0.5", "step_size = nan")).unwrap_err().to_string();
-        assert!(e.contains("controller.nmpc.step_size") && e.contains("NaN"), "{e}");
-        let e = from_toml(&DOC.replace("[1.0, 1.0, 1.0]", "[1.0, -1.0, 1.0]")).unwrap_err().to_string();
+        let e = from_toml(&DOC.replace("step_size = 0.5", "step_size = nan"))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("controller.nmpc.step_size") && e.contains("NaN"),
+            "{e}"
+        );
+        let e = from_toml(&DOC.replace("[1.0, 1.0, 1.0]", "[1.0, -1.0, 1.0]"))
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("controller.nmpc.position_weight[1]"), "{e}");
-        let e = from_toml(&DOC.replace("mode = \"nmpc\"", "mode = \"pid\"")).unwrap_err().to_string();
+        let e = from_toml(&DOC.replace("mode = \"nmpc\"", "mode = \"pid\""))
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("controller.pid"), "{e}");
         let doc = DOC.replace("learning_rate = 0.01", "learning_rate = 0.01\nbatch = 100");
         let e = from_toml(&doc).unwrap_err().to_string();

@@ -56,8 +56,16 @@ pub enum Error {
 
 impl Error {
     /// A [`Error::Config`] from displayable parts.
-    pub(crate) fn config(field: impl Into<String>, value: impl core::fmt::Debug, rule: impl Into<String>) -> Self {
-        Self::Config { field: field.into(), value: format!("{value:?}"), rule: rule.into() }
+    pub(crate) fn config(
+        field: impl Into<String>,
+        value: impl core::fmt::Debug,
+        rule: impl Into<String>,
+    ) -> Self {
+        Self::Config {
+            field: field.into(),
+            value: format!("{value:?}"),
+            rule: rule.into(),
+        }
     }
 }
 

@@ -3,6 +3,8 @@
 //!
 //! Pure computation: no I/O in the hot path, no allocation per tick after construction.
 #![deny(missing_docs)]
+// Index loops mirror the equations (joints, horizon steps, gates) in the numeric code.
+#![allow(clippy::needless_range_loop)]
 
 pub mod align;
 pub mod config;
@@ -15,5 +17,7 @@ pub mod pid;
 #[cfg(test)]
 mod reference;
 pub mod rng;
+#[cfg(feature = "train")]
+pub mod train;
 
 pub use error::{Error, StepError};

@@ -270,7 +270,10 @@ impl OnlineModel {
     pub fn sample(&self, age: usize) -> Option<(&[f32], &[f32])> {
         (age < self.count).then(|| {
             let s = (self.head + self.cap - 1 - age) % self.cap;
-            (&self.ring_x[s * self.inp..(s + 1) * self.inp], &self.ring_t[s * self.op..(s + 1) * self.op])
+            (
+                &self.ring_x[s * self.inp..(s + 1) * self.inp],
+                &self.ring_t[s * self.op..(s + 1) * self.op],
+            )
         })
     }
 
@@ -356,7 +359,15 @@ impl OnlineModel {
     pub fn history_term(&self, hist: &[f32], ch: &mut [f32]) {
         ch[..self.hidp].copy_from_slice(&self.b1);
         let k = self.inp - self.up;
-        kernels::dot_rows(self.isa, self.hid, k, &self.w1[self.up..], self.inp, hist, ch);
+        kernels::dot_rows(
+            self.isa,
+            self.hid,
+            k,
+            &self.w1[self.up..],
+            self.inp,
+            hist,
+            ch,
+        );
     }
 
     /// Forward pass from the history term and the normalised future inputs (`up`); the output
@@ -374,25 +385,60 @@ impl OnlineModel {
         kernels::relu(isa, &mut tape.a2);
         tape.nnz2 = kernels::relu_compact(isa, &tape.z2, &mut tape.idx2, &mut tape.bval);
         tape.out.copy_from_slice(&self.b3);
-        kernels::dot_rows(isa, self.n_out, hidp, &self.w3, hidp, &tape.a2, &mut tape.out);
+        kernels::dot_rows(
+            isa,
+            self.n_out,
+            hidp,
+            &self.w3,
+            hidp,
+            &tape.a2,
+            &mut tape.out,
+        );
     }
 
     /// Adds `(dH/du_norm)^T g_out` to `g_u` (`up`) at the taped point.
     pub fn vjp(&self, tape: &mut HTape, g_out: &[f32], g_u: &mut [f32]) {
         let (isa, hidp, op, up) = (self.isa, self.hidp, self.op, self.up);
         tape.ga.fill(0.0);
-        kernels::gemm(isa, 1, hidp, op, 1.0, Lhs::rows(g_out, op), &self.w3, hidp, &mut tape.ga, hidp);
+        kernels::gemm(
+            isa,
+            1,
+            hidp,
+            op,
+            1.0,
+            Lhs::rows(g_out, op),
+            &self.w3,
+            hidp,
+            &mut tape.ga,
+            hidp,
+        );
         let n2 = tape.nnz2;
         for (v, &i) in tape.bval.iter_mut().zip(&tape.idx2[..n2]) {
             *v = tape.ga[i as usize];
         }
         tape.gb.fill(0.0);
-        kernels::spmv(isa, &tape.idx2[..n2], &tape.bval[..n2], &self.w2, hidp, hidp, &mut tape.gb);
+        kernels::spmv(
+            isa,
+            &tape.idx2[..n2],
+            &tape.bval[..n2],
+            &self.w2,
+            hidp,
+            hidp,
+            &mut tape.gb,
+        );
         let n1 = tape.nnz1;
         for (v, &i) in tape.bval.iter_mut().zip(&tape.idx1[..n1]) {
             *v = tape.gb[i as usize];
         }
-        kernels::spmv(isa, &tape.idx1[..n1], &tape.bval[..n1], &self.w1, self.inp, up, g_u);
+        kernels::spmv(
+            isa,
+            &tape.idx1[..n1],
+            &tape.bval[..n1],
+            &self.w1,
+            self.inp,
+            up,
+            g_u,
+        );
     }
 
     /// Ring slots of the next batch.
@@ -426,16 +472,42 @@ impl OnlineModel {
         self.a1t.copy_from_slice(&self.z1t);
         kernels::relu(isa, &mut self.a1t);
         broadcast_rows(&mut self.z2t, &self.b2, hidp, bp);
-        kernels::gemm(isa, hidp, bp, hidp, 1.0, Lhs::rows(&self.w2, hidp), &self.a1t, bp, &mut self.z2t, bp);
+        kernels::gemm(
+            isa,
+            hidp,
+            bp,
+            hidp,
+            1.0,
+            Lhs::rows(&self.w2, hidp),
+            &self.a1t,
+            bp,
+            &mut self.z2t,
+            bp,
+        );
         self.a2t.copy_from_slice(&self.z2t);
         kernels::relu(isa, &mut self.a2t);
         broadcast_rows(&mut self.z3t, &self.b3, op, bp);
-        kernels::gemm(isa, op, bp, hidp, 1.0, Lhs::rows(&self.w3, hidp), &self.a2t, bp, &mut self.z3t, bp);
+        kernels::gemm(
+            isa,
+            op,
+            bp,
+            hidp,
+            1.0,
+            Lhs::rows(&self.w3, hidp),
+            &self.a2t,
+            bp,
+            &mut self.z3t,
+            bp,
+        );
         // dL/dZ3 = (2/B)(Z3 - T) on the real samples, zero on the padding columns.
         let scale = 2.0 / nb as f32;
         let mut loss = 0.0f32;
         for o in 0..self.n_out {
-            let (z, t, d) = (&self.z3t[o * bp..], &self.tt[o * bp..], &mut self.d3t[o * bp..o * bp + bp]);
+            let (z, t, d) = (
+                &self.z3t[o * bp..],
+                &self.tt[o * bp..],
+                &mut self.d3t[o * bp..o * bp + bp],
+            );
             for b in 0..nb {
                 let e = z[b] - t[b];
                 loss += e * e;
@@ -445,16 +517,60 @@ impl OnlineModel {
         loss /= nb as f32;
         // Backward through the current W3 and W2, before they change.
         self.d2t.fill(0.0);
-        kernels::gemm(isa, hidp, bp, op, 1.0, Lhs::transposed(&self.w3, hidp), &self.d3t, bp, &mut self.d2t, bp);
+        kernels::gemm(
+            isa,
+            hidp,
+            bp,
+            op,
+            1.0,
+            Lhs::transposed(&self.w3, hidp),
+            &self.d3t,
+            bp,
+            &mut self.d2t,
+            bp,
+        );
         relu_mask(&mut self.d2t, &self.z2t);
         self.d1t.fill(0.0);
-        kernels::gemm(isa, hidp, bp, hidp, 1.0, Lhs::transposed(&self.w2, hidp), &self.d2t, bp, &mut self.d1t, bp);
+        kernels::gemm(
+            isa,
+            hidp,
+            bp,
+            hidp,
+            1.0,
+            Lhs::transposed(&self.w2, hidp),
+            &self.d2t,
+            bp,
+            &mut self.d1t,
+            bp,
+        );
         relu_mask(&mut self.d1t, &self.z1t);
         // Updates of layers 3 and 2: W -= eta_w D A^T, b -= eta_b D 1.
         transpose(&self.a2t, bp, bp, hidp, &mut self.a2s, hidp);
         transpose(&self.a1t, bp, bp, hidp, &mut self.a1s, hidp);
-        kernels::gemm(isa, op, hidp, bp, -self.lr_w, Lhs::rows(&self.d3t, bp), &self.a2s, hidp, &mut self.w3, hidp);
-        kernels::gemm(isa, hidp, hidp, bp, -self.lr_w, Lhs::rows(&self.d2t, bp), &self.a1s, hidp, &mut self.w2, hidp);
+        kernels::gemm(
+            isa,
+            op,
+            hidp,
+            bp,
+            -self.lr_w,
+            Lhs::rows(&self.d3t, bp),
+            &self.a2s,
+            hidp,
+            &mut self.w3,
+            hidp,
+        );
+        kernels::gemm(
+            isa,
+            hidp,
+            hidp,
+            bp,
+            -self.lr_w,
+            Lhs::rows(&self.d2t, bp),
+            &self.a1s,
+            hidp,
+            &mut self.w2,
+            hidp,
+        );
         row_sums(&self.d3t, bp, nb, &mut self.rowsum[..op]);
         for (b, &g) in self.b3.iter_mut().zip(self.rowsum.iter()) {
             *b -= self.lr_b * g;
@@ -474,7 +590,18 @@ impl OnlineModel {
     fn first_layer(&mut self) {
         let (hidp, bp, inp) = (self.hidp, self.bp, self.inp);
         broadcast_rows(&mut self.z1t, &self.b1, hidp, bp);
-        kernels::gemm(self.isa, hidp, bp, inp, 1.0, Lhs::rows(&self.w1, inp), &self.xt, bp, &mut self.z1t, bp);
+        kernels::gemm(
+            self.isa,
+            hidp,
+            bp,
+            inp,
+            1.0,
+            Lhs::rows(&self.w1, inp),
+            &self.xt,
+            bp,
+            &mut self.z1t,
+            bp,
+        );
     }
 
     /// `loops_per_tick` SGD steps (see module docs). Allocation-free.
@@ -500,7 +627,18 @@ impl OnlineModel {
                 self.draw_batch();
                 self.gather();
                 self.gram.fill(0.0);
-                kernels::gemm(isa, bp, bp, inp, 1.0, Lhs::rows(&self.xs, inp), &self.xt, bp, &mut self.gram, bp);
+                kernels::gemm(
+                    isa,
+                    bp,
+                    bp,
+                    inp,
+                    1.0,
+                    Lhs::rows(&self.xs, inp),
+                    &self.xt,
+                    bp,
+                    &mut self.gram,
+                    bp,
+                );
                 self.first_layer();
                 self.d1sum.fill(0.0);
                 for l in 0..self.loops {
@@ -513,14 +651,36 @@ impl OnlineModel {
                     for (s, &d) in self.d1sum.iter_mut().zip(self.d1t.iter()) {
                         *s += d;
                     }
-                    kernels::gemm(isa, hidp, bp, bp, -self.lr_w, Lhs::rows(&self.d1t, bp), &self.gram, bp, &mut self.z1t, bp);
+                    kernels::gemm(
+                        isa,
+                        hidp,
+                        bp,
+                        bp,
+                        -self.lr_w,
+                        Lhs::rows(&self.d1t, bp),
+                        &self.gram,
+                        bp,
+                        &mut self.z1t,
+                        bp,
+                    );
                     for (row, &g) in self.z1t.chunks_exact_mut(bp).zip(self.rowsum.iter()) {
                         for z in row {
                             *z -= self.lr_b * g;
                         }
                     }
                 }
-                kernels::gemm(isa, hidp, inp, bp, -self.lr_w, Lhs::rows(&self.d1sum, bp), &self.xs, inp, &mut self.w1, inp);
+                kernels::gemm(
+                    isa,
+                    hidp,
+                    inp,
+                    bp,
+                    -self.lr_w,
+                    Lhs::rows(&self.d1sum, bp),
+                    &self.xs,
+                    inp,
+                    &mut self.w1,
+                    inp,
+                );
             }
             BatchSelection::Random => {
                 for l in 0..self.loops {
@@ -532,7 +692,18 @@ impl OnlineModel {
                         status.loss_first = loss;
                     }
                     status.loss_last = loss;
-                    kernels::gemm(isa, hidp, inp, bp, -self.lr_w, Lhs::rows(&self.d1t, bp), &self.xs, inp, &mut self.w1, inp);
+                    kernels::gemm(
+                        isa,
+                        hidp,
+                        inp,
+                        bp,
+                        -self.lr_w,
+                        Lhs::rows(&self.d1t, bp),
+                        &self.xs,
+                        inp,
+                        &mut self.w1,
+                        inp,
+                    );
                 }
             }
         }
@@ -567,7 +738,14 @@ impl OnlineModel {
 
     /// Mutable access to the parameters (same order), for tests and for loading a snapshot.
     pub fn parameters_mut(&mut self) -> [&mut [f32]; 6] {
-        [&mut self.w1, &mut self.b1, &mut self.w2, &mut self.b2, &mut self.w3, &mut self.b3]
+        [
+            &mut self.w1,
+            &mut self.b1,
+            &mut self.w2,
+            &mut self.b2,
+            &mut self.w3,
+            &mut self.b3,
+        ]
     }
 
     /// `(inp, hidp, op)`: row strides of the parameters.

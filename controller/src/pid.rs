@@ -31,14 +31,21 @@ impl Pid {
     /// Invalid configuration or a missing `[controller.pid]`.
     pub fn new(cfg: &ControllerConfig) -> Result<Self, Error> {
         cfg.validate()?;
-        let pid = cfg.pid.as_ref().ok_or_else(|| Error::config("controller.pid", "missing", "required for the PID"))?;
+        let pid = cfg
+            .pid
+            .as_ref()
+            .ok_or_else(|| Error::config("controller.pid", "missing", "required for the PID"))?;
         Ok(Self::from_parts(pid, &cfg.gears))
     }
 
     /// From already validated parts.
     #[must_use]
     pub fn from_parts(pid: &PidConfig, gears: &GearConfig) -> Self {
-        Self { cfg: pid.clone(), rpm: gears.rpm[pid.gear.index()], integral: [0.0; JOINTS] }
+        Self {
+            cfg: pid.clone(),
+            rpm: gears.rpm[pid.gear.index()],
+            integral: [0.0; JOINTS],
+        }
     }
 
     /// Clears the integrators.
@@ -71,7 +78,10 @@ impl Pid {
             }
         }
         if !(dt_s > 0.0 && dt_s.is_finite()) {
-            return Err(StepError::NonFiniteInput { field: "dt_s", index: 0 });
+            return Err(StepError::NonFiniteInput {
+                field: "dt_s",
+                index: 0,
+            });
         }
         let c = &self.cfg;
         let mut valves = [0.0f32; JOINTS];
@@ -92,7 +102,11 @@ impl Pid {
                 self.integral[k] = self.integral[k].clamp(-bound, bound);
             }
             let u = pd + c.ki[k] * self.integral[k];
-            let fade = if c.dead_band_rad[k] > 0.0 { (e.abs() / c.dead_band_rad[k]).min(1.0) } else { 1.0 };
+            let fade = if c.dead_band_rad[k] > 0.0 {
+                (e.abs() / c.dead_band_rad[k]).min(1.0)
+            } else {
+                1.0
+            };
             let comp = if u > 0.0 {
                 c.dead_zone[k] * fade
             } else if u < 0.0 {
@@ -102,7 +116,11 @@ impl Pid {
             };
             valves[k] = (u + comp).clamp(lo, hi);
         }
-        Ok(Command { valves, engine_rpm: self.rpm, gear: c.gear })
+        Ok(Command {
+            valves,
+            engine_rpm: self.rpm,
+            gear: c.gear,
+        })
     }
 }
 
@@ -132,7 +150,9 @@ mod tests {
         let mut peak_integral = 0.0f32;
         for _ in 0..(seconds / dt) as usize {
             let qd: [f32; JOINTS] = [0.0; JOINTS];
-            let cmd = pid.step(q, qd, [target; JOINTS], [0.0; JOINTS], dt).unwrap();
+            let cmd = pid
+                .step(q, qd, [target; JOINTS], [0.0; JOINTS], dt)
+                .unwrap();
             for k in 0..JOINTS {
                 let u = cmd.valves[k];
                 assert!((-1.0..=1.0).contains(&u));
@@ -147,8 +167,20 @@ mod tests {
     #[test]
     fn compensation_removes_the_dead_zone_error() {
         let gears = GearConfig::default();
-        let mut plain = Pid::from_parts(&PidConfig { ki: [0.0; JOINTS], ..cfg(0.0) }, &gears);
-        let mut comp = Pid::from_parts(&PidConfig { ki: [0.0; JOINTS], ..cfg(0.15) }, &gears);
+        let mut plain = Pid::from_parts(
+            &PidConfig {
+                ki: [0.0; JOINTS],
+                ..cfg(0.0)
+            },
+            &gears,
+        );
+        let mut comp = Pid::from_parts(
+            &PidConfig {
+                ki: [0.0; JOINTS],
+                ..cfg(0.15)
+            },
+            &gears,
+        );
         let (e_plain, _) = simulate(&mut plain, 0.5, 10.0);
         let (e_comp, _) = simulate(&mut comp, 0.5, 10.0);
         // P only: the joint stops where kp e = dead zone, e = 0.075 rad.
@@ -164,11 +196,23 @@ mod tests {
         let (_, peak) = simulate(&mut pid, 3.0, 4.0);
         assert!(peak <= 0.3 + 1e-6, "integral term {peak}");
         // While saturated and pushing out, the integrator stayed put.
-        assert!(pid.integral_term()[0].abs() < 0.05, "wound up to {:?}", pid.integral_term());
-        let cmd = pid.step([0.0; 3], [0.0; 3], [0.0; 3], [0.0; 3], 0.02).unwrap();
+        assert!(
+            pid.integral_term()[0].abs() < 0.05,
+            "wound up to {:?}",
+            pid.integral_term()
+        );
+        let cmd = pid
+            .step([0.0; 3], [0.0; 3], [0.0; 3], [0.0; 3], 0.02)
+            .unwrap();
         assert_eq!(cmd.engine_rpm, 1450.0);
         assert_eq!(cmd.gear, Gear::Medium);
-        assert!(pid.step([f32::NAN, 0.0, 0.0], [0.0; 3], [0.0; 3], [0.0; 3], 0.02).is_err());
-        assert!(pid.step([0.0; 3], [0.0; 3], [0.0; 3], [0.0; 3], 0.0).is_err());
+        assert!(
+            pid.step([f32::NAN, 0.0, 0.0], [0.0; 3], [0.0; 3], [0.0; 3], 0.02)
+                .is_err()
+        );
+        assert!(
+            pid.step([0.0; 3], [0.0; 3], [0.0; 3], [0.0; 3], 0.0)
+                .is_err()
+        );
     }
 }

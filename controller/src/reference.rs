@@ -13,7 +13,12 @@ pub(crate) fn affine(w: &[f32], b: &[f32], x: &[f64]) -> Vec<f64> {
     let n_in = x.len();
     b.iter()
         .enumerate()
-        .map(|(o, &bo)| f64::from(bo) + (0..n_in).map(|c| f64::from(w[o * n_in + c]) * x[c]).sum::<f64>())
+        .map(|(o, &bo)| {
+            f64::from(bo)
+                + (0..n_in)
+                    .map(|c| f64::from(w[o * n_in + c]) * x[c])
+                    .sum::<f64>()
+        })
         .collect()
 }
 
@@ -25,7 +30,10 @@ pub(crate) fn relu(v: Vec<f64>) -> Vec<f64> {
 pub(crate) fn norm_cell(w: &SsmpWeights, cell: &[f32; CELL_DIM]) -> Vec<f64> {
     (0..CELL_DIM)
         .map(|i| {
-            let (lo, hi) = (f64::from(w.meta.input_min[i]), f64::from(w.meta.input_max[i]));
+            let (lo, hi) = (
+                f64::from(w.meta.input_min[i]),
+                f64::from(w.meta.input_max[i]),
+            );
             (f64::from(cell[i]) - lo) / (hi - lo)
         })
         .collect()
@@ -37,7 +45,10 @@ pub(crate) fn norm_future(w: &SsmpWeights, u: &[f32]) -> Vec<f64> {
         .enumerate()
         .map(|(i, &x)| {
             let c = CELL_DIM - INPUT_DIM + i % INPUT_DIM;
-            let (lo, hi) = (f64::from(w.meta.input_min[c]), f64::from(w.meta.input_max[c]));
+            let (lo, hi) = (
+                f64::from(w.meta.input_min[c]),
+                f64::from(w.meta.input_max[c]),
+            );
             (f64::from(x) - lo) / (hi - lo)
         })
         .collect()
@@ -76,7 +87,10 @@ pub(crate) fn predict(w: &SsmpWeights, cells: &[[f32; CELL_DIM]], u: &[f32]) -> 
     z.iter()
         .enumerate()
         .map(|(i, &zi)| {
-            let (lo, hi) = (f64::from(w.meta.output_min[i]), f64::from(w.meta.output_max[i]));
+            let (lo, hi) = (
+                f64::from(w.meta.output_min[i]),
+                f64::from(w.meta.output_max[i]),
+            );
             zi * (hi - lo) + lo
         })
         .collect()
@@ -102,7 +116,9 @@ impl RefH {
 
     fn layer(w: &[f64], b: &[f64], x: &[f64], n_out: usize) -> Vec<f64> {
         let n_in = x.len();
-        (0..n_out).map(|o| b[o] + (0..n_in).map(|c| w[o * n_in + c] * x[c]).sum::<f64>()).collect()
+        (0..n_out)
+            .map(|o| b[o] + (0..n_in).map(|c| w[o * n_in + c] * x[c]).sum::<f64>())
+            .collect()
     }
 
     /// `(z1, z2, out)`.
@@ -128,7 +144,14 @@ impl RefH {
     }
 
     /// One SGD step on the batch, gradients by backpropagation written out longhand.
-    pub(crate) fn sgd_step(&mut self, xs: &[Vec<f64>], ts: &[Vec<f64>], n_out: usize, lr_w: f64, lr_b: f64) {
+    pub(crate) fn sgd_step(
+        &mut self,
+        xs: &[Vec<f64>],
+        ts: &[Vec<f64>],
+        n_out: usize,
+        lr_w: f64,
+        lr_b: f64,
+    ) {
         let (inp, hidp, op) = (self.inp, self.hidp, self.op);
         let mut g: [Vec<f64>; 6] = core::array::from_fn(|i| vec![0.0; self.w[i].len()]);
         let nb = xs.len() as f64;
@@ -136,12 +159,32 @@ impl RefH {
             let (z1, z2, o) = self.forward(x);
             let a1: Vec<f64> = z1.iter().map(|v| v.max(0.0)).collect();
             let a2: Vec<f64> = z2.iter().map(|v| v.max(0.0)).collect();
-            let d3: Vec<f64> = (0..op).map(|i| if i < n_out { 2.0 * (o[i] - t[i]) / nb } else { 0.0 }).collect();
+            let d3: Vec<f64> = (0..op)
+                .map(|i| {
+                    if i < n_out {
+                        2.0 * (o[i] - t[i]) / nb
+                    } else {
+                        0.0
+                    }
+                })
+                .collect();
             let d2: Vec<f64> = (0..hidp)
-                .map(|u| if z2[u] > 0.0 { (0..op).map(|i| self.w[4][i * hidp + u] * d3[i]).sum() } else { 0.0 })
+                .map(|u| {
+                    if z2[u] > 0.0 {
+                        (0..op).map(|i| self.w[4][i * hidp + u] * d3[i]).sum()
+                    } else {
+                        0.0
+                    }
+                })
                 .collect();
             let d1: Vec<f64> = (0..hidp)
-                .map(|u| if z1[u] > 0.0 { (0..hidp).map(|i| self.w[2][i * hidp + u] * d2[i]).sum() } else { 0.0 })
+                .map(|u| {
+                    if z1[u] > 0.0 {
+                        (0..hidp).map(|i| self.w[2][i * hidp + u] * d2[i]).sum()
+                    } else {
+                        0.0
+                    }
+                })
                 .collect();
             for i in 0..op {
                 for u in 0..hidp {
@@ -171,7 +214,12 @@ impl RefH {
 
 /// Relative error of two gradient vectors in the 2-norm.
 pub(crate) fn rel_err(a: &[f64], b: &[f64]) -> f64 {
-    let d: f64 = a.iter().zip(b).map(|(x, y)| (x - y) * (x - y)).sum::<f64>().sqrt();
+    let d: f64 = a
+        .iter()
+        .zip(b)
+        .map(|(x, y)| (x - y) * (x - y))
+        .sum::<f64>()
+        .sqrt();
     let na: f64 = a.iter().map(|x| x * x).sum::<f64>().sqrt();
     let nb: f64 = b.iter().map(|x| x * x).sum::<f64>().sqrt();
     d / na.max(nb).max(1e-30)

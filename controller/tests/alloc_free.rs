@@ -4,7 +4,9 @@
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::sync::atomic::{AtomicUsize, Ordering};
 
-use controller::config::{BatchSelection, ControllerConfig, GearConfig, GearSearch, Gear, OutputRule, PidConfig};
+use controller::config::{
+    BatchSelection, ControllerConfig, Gear, GearConfig, GearSearch, OutputRule, PidConfig,
+};
 use controller::model::{ModelMeta, SsmpWeights};
 use controller::nmpc::{Nmpc, Reference, TickInput};
 use controller::pid::Pid;
@@ -35,16 +37,31 @@ unsafe impl GlobalAlloc for Counting {
 #[global_allocator]
 static GLOBAL: Counting = Counting;
 
-fn run(c: &mut Nmpc, ticks: usize, start: usize, rng: &mut SplitMix64, r_pos: &[f32], r_vel: &[f32]) -> usize {
+fn run(
+    c: &mut Nmpc,
+    ticks: usize,
+    start: usize,
+    rng: &mut SplitMix64,
+    r_pos: &[f32],
+    r_vel: &[f32],
+) -> usize {
     for k in start..start + ticks {
         let t = k as f32 * 0.02;
         let state = core::array::from_fn(|i| 0.3 * (t * (1.0 + i as f32 * 0.1)).sin());
-        let applied = [rng.symmetric(0.5), rng.symmetric(0.5), rng.symmetric(0.5), 1450.0];
+        let applied = [
+            rng.symmetric(0.5),
+            rng.symmetric(0.5),
+            rng.symmetric(0.5),
+            1450.0,
+        ];
         let input = TickInput {
             now_ns: k as u64 * 20_000_000,
             state,
             applied,
-            reference: Reference { position_rad: r_pos, velocity_rad_s: r_vel },
+            reference: Reference {
+                position_rad: r_pos,
+                velocity_rad_s: r_vel,
+            },
         };
         if c.prepare(&input).is_ok() {
             let sol = *c.solve().expect("solve");
@@ -61,8 +78,18 @@ fn run(c: &mut Nmpc, ticks: usize, start: usize, rng: &mut SplitMix64, r_pos: &[
 #[test]
 fn thousand_ticks_allocate_nothing() {
     let variants = [
-        (BatchSelection::Latest, GearSearch::AfterGd, false, OutputRule::Mean),
-        (BatchSelection::Random, GearSearch::PerGear, true, OutputRule::First),
+        (
+            BatchSelection::Latest,
+            GearSearch::AfterGd,
+            false,
+            OutputRule::Mean,
+        ),
+        (
+            BatchSelection::Random,
+            GearSearch::PerGear,
+            true,
+            OutputRule::First,
+        ),
     ];
     for (sel, search, warm, output) in variants {
         let (h, n, j) = (20, 10, 128);
@@ -81,7 +108,12 @@ fn thousand_ticks_allocate_nothing() {
         let before = ALLOCS.load(Ordering::Relaxed);
         run(&mut c, 1000, next, &mut rng, &r_pos, &r_vel);
         let after = ALLOCS.load(Ordering::Relaxed);
-        assert_eq!(after - before, 0, "{sel:?} {search:?}: {} allocations in 1000 ticks", after - before);
+        assert_eq!(
+            after - before,
+            0,
+            "{sel:?} {search:?}: {} allocations in 1000 ticks",
+            after - before
+        );
     }
     let pid_cfg = PidConfig {
         kp: [2.0; 3],

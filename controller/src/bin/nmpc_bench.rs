@@ -24,7 +24,8 @@ use controller::model::{ModelMeta, SsmpWeights};
 use controller::nmpc::{Nmpc, Reference, TickInput};
 use controller::rng::SplitMix64;
 
-const CONFIGS: [(usize, usize, usize); 4] = [(20, 128, 10), (20, 64, 10), (10, 128, 5), (10, 64, 5)];
+const CONFIGS: [(usize, usize, usize); 4] =
+    [(20, 128, 10), (20, 64, 10), (10, 128, 5), (10, 64, 5)];
 
 struct Args {
     json: bool,
@@ -35,7 +36,13 @@ struct Args {
 }
 
 fn parse_args() -> Result<Args> {
-    let mut a = Args { json: false, ticks: 1000, warmup: 200, simd: SimdChoice::Auto, study: None };
+    let mut a = Args {
+        json: false,
+        ticks: 1000,
+        warmup: 200,
+        simd: SimdChoice::Auto,
+        study: None,
+    };
     let mut it = std::env::args().skip(1);
     while let Some(arg) = it.next() {
         match arg.as_str() {
@@ -71,7 +78,8 @@ fn flops(h: usize, j: usize, n: usize, cfg: &ControllerConfig) -> (f64, f64, f64
     let (nu, no, nh) = (4.0 * n, 3.0 * n, 13.0 * h);
     let g_fwd = 2.0 * (j * nu + j * j + no * j);
     let h_fwd = 2.0 * (hid * nu + hid * hid + no * hid);
-    let predict = 2.0 * 4.0 * j * j * (h - 1.0) + 2.0 * 4.0 * j * 13.0 + 2.0 * j * j + g_fwd + 2.0 * hid * nh;
+    let predict =
+        2.0 * 4.0 * j * j * (h - 1.0) + 2.0 * 4.0 * j * 13.0 + 2.0 * j * j + g_fwd + 2.0 * hid * nh;
     // Forward and backward of G and H per iteration, the final forward, two gear evaluations.
     let nmpc = iters * 2.0 * (g_fwd + h_fwd) + 3.0 * (g_fwd + h_fwd);
     let inp = nu + nh;
@@ -85,7 +93,12 @@ fn percentile(sorted: &[f64], p: f64) -> f64 {
     sorted[idx]
 }
 
-fn setup(h: usize, j: usize, n: usize, simd: SimdChoice) -> Result<(ControllerConfig, SsmpWeights)> {
+fn setup(
+    h: usize,
+    j: usize,
+    n: usize,
+    simd: SimdChoice,
+) -> Result<(ControllerConfig, SsmpWeights)> {
     let mut cfg = ControllerConfig::for_dims(h, n, j);
     cfg.simd = simd;
     cfg.nmpc.max_iterations = 30;
@@ -106,7 +119,12 @@ fn measurement(k: usize, rng: &mut SplitMix64) -> ([f32; 9], [f32; 4]) {
         x[3 + q] = 0.5 * w * (w * t).cos();
         x[6 + q] = -0.5 * w * w * (w * t).sin();
     }
-    let u = [rng.symmetric(0.8), rng.symmetric(0.8), rng.symmetric(0.8), 1450.0];
+    let u = [
+        rng.symmetric(0.8),
+        rng.symmetric(0.8),
+        rng.symmetric(0.8),
+        1450.0,
+    ];
     (x, u)
 }
 
@@ -117,7 +135,12 @@ fn bench(h: usize, j: usize, n: usize, args: &Args) -> Result<String> {
     let r_vel = vec![0.0f32; 3 * n];
     let mut rng = SplitMix64::new(7);
     let total = args.warmup + args.ticks;
-    let mut times = [Vec::with_capacity(total), Vec::with_capacity(total), Vec::with_capacity(total), Vec::with_capacity(total)];
+    let mut times = [
+        Vec::with_capacity(total),
+        Vec::with_capacity(total),
+        Vec::with_capacity(total),
+        Vec::with_capacity(total),
+    ];
     let mut iterations = 0u64;
     let mut trained = 0u64;
     let mut last = None;
@@ -127,7 +150,10 @@ fn bench(h: usize, j: usize, n: usize, args: &Args) -> Result<String> {
             now_ns: k as u64 * 20_000_000,
             state,
             applied,
-            reference: Reference { position_rad: &r_pos, velocity_rad_s: &r_vel },
+            reference: Reference {
+                position_rad: &r_pos,
+                velocity_rad_s: &r_vel,
+            },
         };
         let t0 = Instant::now();
         let ready = c.prepare(&input).is_ok();
@@ -151,7 +177,10 @@ fn bench(h: usize, j: usize, n: usize, args: &Args) -> Result<String> {
         }
     }
     if trained != args.ticks as u64 {
-        bail!("online model trained on {trained} of {} ticks (warm-up too short?)", args.ticks);
+        bail!(
+            "online model trained on {trained} of {} ticks (warm-up too short?)",
+            args.ticks
+        );
     }
     let stats: Vec<(f64, f64)> = times
         .iter_mut()
@@ -209,7 +238,7 @@ fn warm_start_study(h: usize, j: usize, n: usize, args: &Args) -> Result<String>
     let (cfg, w) = setup(h, j, n, args.simd)?;
     // One controller per (start, iteration budget), all fed the same measurements; the
     // measured machine follows the commands of the cold 30-iteration controller.
-    let mut make = |warm: bool, iters: u32| -> Result<Nmpc> {
+    let make = |warm: bool, iters: u32| -> Result<Nmpc> {
         let mut c = cfg.clone();
         c.nmpc.warm_start = warm;
         c.nmpc.max_iterations = iters;
@@ -232,7 +261,10 @@ fn warm_start_study(h: usize, j: usize, n: usize, args: &Args) -> Result<String>
             now_ns: k as u64 * 20_000_000,
             state,
             applied,
-            reference: Reference { position_rad: &r_pos, velocity_rad_s: &r_vel },
+            reference: Reference {
+                position_rad: &r_pos,
+                velocity_rad_s: &r_vel,
+            },
         };
         let mut row = [[f64::NAN; 6]; 2];
         for (wi, ki, c) in &mut ctrls {
@@ -256,12 +288,21 @@ fn warm_start_study(h: usize, j: usize, n: usize, args: &Args) -> Result<String>
         }
     }
     let m = measured.max(1) as f64;
-    let fmt = |v: &[f64; 6]| v.iter().map(|x| format!("{:.5}", x / m)).collect::<Vec<_>>().join(",");
+    let fmt = |v: &[f64; 6]| {
+        v.iter()
+            .map(|x| format!("{:.5}", x / m))
+            .collect::<Vec<_>>()
+            .join(",")
+    };
     Ok(format!(
         "{{\"study\":\"warm-start\",\"h\":{h},\"j\":{j},\"N\":{n},\"iterations\":[1,2,5,10,20,30],\"cold_cost\":[{}],\"warm_cost\":[{}],\"warm_iterations_to_cold30\":{:.2},\"warm_reached_cold30_fraction\":{:.3},\"ticks\":{measured}}}",
         fmt(&cost[0]),
         fmt(&cost[1]),
-        if reach_count > 0 { reach / reach_count as f64 } else { f64::NAN },
+        if reach_count > 0 {
+            reach / reach_count as f64
+        } else {
+            f64::NAN
+        },
         reach_count as f64 / m,
     ))
 }

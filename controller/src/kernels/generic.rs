@@ -226,7 +226,7 @@ pub(crate) fn exp(x: f32) -> f32 {
     let p = p * r + 8.333_452e-3;
     let p = p * r + 4.166_579_6e-2;
     let p = p * r + 1.666_666_5e-1;
-    let p = p * r + 5.000_000_1e-1;
+    let p = p * r + 0.5;
     let p = p * (r * r) + r + 1.0;
     // 2^n from the integer sitting in the mantissa of n + 2^23 + 127 (valid for |n| <= 127,
     // which the clamp guarantees); avoids a float-to-int conversion.
@@ -274,7 +274,7 @@ pub(crate) fn relu_compact(z: &[f32], idx: &mut [u32], val: &mut [f32]) -> usize
         // Branch-free: always write, advance only on an active unit. n <= i < len.
         idx[n.min(i)] = i as u32;
         val[n.min(i)] = v;
-        n += usize::from(!(v <= 0.0));
+        n += usize::from(v > 0.0 || v.is_nan());
     }
     n
 }

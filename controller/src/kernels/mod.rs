@@ -76,7 +76,9 @@ impl Isa {
 
     /// Every variant this CPU supports, fastest first (for tests and benchmarks).
     pub fn available() -> impl Iterator<Item = Self> {
-        [IsaKind::Avx512, IsaKind::Avx2, IsaKind::Portable].into_iter().filter_map(Self::new)
+        [IsaKind::Avx512, IsaKind::Avx2, IsaKind::Portable]
+            .into_iter()
+            .filter_map(Self::new)
     }
 }
 
@@ -95,13 +97,21 @@ impl<'a> Lhs<'a> {
     /// A row-major matrix with row stride `ld`.
     #[must_use]
     pub const fn rows(data: &'a [f32], ld: usize) -> Self {
-        Self { data, rs: ld, cs: 1 }
+        Self {
+            data,
+            rs: ld,
+            cs: 1,
+        }
     }
 
     /// The transpose of a row-major matrix with row stride `ld`.
     #[must_use]
     pub const fn transposed(data: &'a [f32], ld: usize) -> Self {
-        Self { data, rs: 1, cs: ld }
+        Self {
+            data,
+            rs: 1,
+            cs: ld,
+        }
     }
 }
 
@@ -217,11 +227,17 @@ pub fn gemm(
     c: &mut [f32],
     ldc: usize,
 ) {
-    assert!(n % 16 == 0, "gemm: n = {n} is not a multiple of 16");
+    assert!(
+        n.is_multiple_of(16),
+        "gemm: n = {n} is not a multiple of 16"
+    );
     if m == 0 || n == 0 || k == 0 {
         return;
     }
-    assert!(l.data.len() > (m - 1) * l.rs + (k - 1) * l.cs, "gemm: L too short");
+    assert!(
+        l.data.len() > (m - 1) * l.rs + (k - 1) * l.cs,
+        "gemm: L too short"
+    );
     assert!(r.len() >= (k - 1) * ldr + n, "gemm: R too short");
     assert!(c.len() >= (m - 1) * ldc + n, "gemm: C too short");
     assert!(m == 1 || ldc >= n, "gemm: rows of C overlap");
@@ -234,15 +250,34 @@ pub fn gemm(
 /// # Panics
 /// If `n` is not a multiple of 16, `y` is shorter than `n`, or a row is out of `r`.
 pub fn spmv(isa: Isa, idx: &[u32], val: &[f32], r: &[f32], ldr: usize, n: usize, y: &mut [f32]) {
-    assert!(n % 16 == 0, "spmv: n = {n} is not a multiple of 16");
-    assert!(y.len() >= n && val.len() >= idx.len(), "spmv: y or val too short");
+    assert!(
+        n.is_multiple_of(16),
+        "spmv: n = {n} is not a multiple of 16"
+    );
+    assert!(
+        y.len() >= n && val.len() >= idx.len(),
+        "spmv: y or val too short"
+    );
     if n == 0 {
         return;
     }
-    let rows_ok = idx.iter().fold(true, |ok, &i| ok & (i as usize * ldr + n <= r.len()));
+    let rows_ok = idx
+        .iter()
+        .fold(true, |ok, &i| ok & (i as usize * ldr + n <= r.len()));
     assert!(rows_ok, "spmv: row index out of R");
     let nnz = idx.len();
-    dispatch!(isa, spmv(nnz, idx.as_ptr(), val.as_ptr(), r.as_ptr(), ldr, n, y.as_mut_ptr()));
+    dispatch!(
+        isa,
+        spmv(
+            nnz,
+            idx.as_ptr(),
+            val.as_ptr(),
+            r.as_ptr(),
+            ldr,
+            n,
+            y.as_mut_ptr()
+        )
+    );
 }
 
 /// `y[o] += sum_{c < k} a[o * lda + c] * x[c]` for `o < m`.
@@ -250,12 +285,21 @@ pub fn spmv(isa: Isa, idx: &[u32], val: &[f32], r: &[f32], ldr: usize, n: usize,
 /// # Panics
 /// If `k` is not a multiple of 16 or an operand is too short.
 pub fn dot_rows(isa: Isa, m: usize, k: usize, a: &[f32], lda: usize, x: &[f32], y: &mut [f32]) {
-    assert!(k % 16 == 0, "dot_rows: k = {k} is not a multiple of 16");
+    assert!(
+        k.is_multiple_of(16),
+        "dot_rows: k = {k} is not a multiple of 16"
+    );
     if m == 0 || k == 0 {
         return;
     }
-    assert!(a.len() >= (m - 1) * lda + k && x.len() >= k && y.len() >= m, "dot_rows: extents");
-    dispatch!(isa, dot_rows(m, k, a.as_ptr(), lda, x.as_ptr(), y.as_mut_ptr()));
+    assert!(
+        a.len() >= (m - 1) * lda + k && x.len() >= k && y.len() >= m,
+        "dot_rows: extents"
+    );
+    dispatch!(
+        isa,
+        dot_rows(m, k, a.as_ptr(), lda, x.as_ptr(), y.as_mut_ptr())
+    );
 }
 
 /// One LSTM cell update (gate order `i, f, g, o`, each `c.len()` long) in place on `c`, `h`.
@@ -263,7 +307,10 @@ pub fn dot_rows(isa: Isa, m: usize, k: usize, a: &[f32], lda: usize, x: &[f32], 
 /// # Panics
 /// If `gates` is shorter than `4 * c.len()` or `h` shorter than `c`.
 pub fn lstm_cell(isa: Isa, gates: &[f32], c: &mut [f32], h: &mut [f32]) {
-    assert!(gates.len() >= 4 * c.len() && h.len() >= c.len(), "lstm_cell: extents");
+    assert!(
+        gates.len() >= 4 * c.len() && h.len() >= c.len(),
+        "lstm_cell: extents"
+    );
     dispatch!(isa, lstm_cell(gates, c, h));
 }
 
@@ -273,7 +320,10 @@ pub fn lstm_cell(isa: Isa, gates: &[f32], c: &mut [f32], h: &mut [f32]) {
 /// # Panics
 /// If `idx` or `val` is shorter than `z`.
 pub fn relu_compact(isa: Isa, z: &[f32], idx: &mut [u32], val: &mut [f32]) -> usize {
-    assert!(idx.len() >= z.len() && val.len() >= z.len(), "relu_compact: extents");
+    assert!(
+        idx.len() >= z.len() && val.len() >= z.len(),
+        "relu_compact: extents"
+    );
     dispatch!(isa, relu_compact(z, idx, val))
 }
 

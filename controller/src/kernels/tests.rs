@@ -38,16 +38,24 @@ fn gemm_matches_reference_on_all_variants_and_tails() {
         let mut want = vec![0.0f64; m * n];
         for i in 0..m {
             for j in 0..n {
-                let s: f64 = (0..k).map(|kk| f64::from(l[i * k + kk]) * f64::from(r[kk * ldr + j])).sum();
+                let s: f64 = (0..k)
+                    .map(|kk| f64::from(l[i * k + kk]) * f64::from(r[kk * ldr + j]))
+                    .sum();
                 want[i * n + j] = f64::from(c0[i * n + j]) + f64::from(alpha) * s;
             }
         }
         for isa in Isa::available() {
-            for (lhs, name) in [(Lhs::rows(&l, k), "rows"), (Lhs::transposed(&lt, m), "transposed")] {
+            for (lhs, name) in [
+                (Lhs::rows(&l, k), "rows"),
+                (Lhs::transposed(&lt, m), "transposed"),
+            ] {
                 let mut c = c0.clone();
                 gemm(isa, m, n, k, alpha, lhs, &r, ldr, &mut c, n);
                 for (idx, (&got, &w)) in c.iter().zip(&want).enumerate() {
-                    assert!(close(got, w, 1e-5), "{isa:?} {name} {m}x{n}x{k} [{idx}]: {got} vs {w}");
+                    assert!(
+                        close(got, w, 1e-5),
+                        "{isa:?} {name} {m}x{n}x{k} [{idx}]: {got} vs {w}"
+                    );
                 }
             }
         }
@@ -57,7 +65,13 @@ fn gemm_matches_reference_on_all_variants_and_tails() {
 #[test]
 fn spmv_matches_dense_product_over_active_units() {
     let mut rng = SplitMix64::new(2);
-    for &(rows, n) in &[(128usize, 128usize), (64, 32), (40, 48), (128, 512), (7, 16)] {
+    for &(rows, n) in &[
+        (128usize, 128usize),
+        (64, 32),
+        (40, 48),
+        (128, 512),
+        (7, 16),
+    ] {
         let z: Vec<f32> = rand_vec(&mut rng, rows);
         let ldr = n;
         let r = rand_vec(&mut rng, rows * ldr);
@@ -65,7 +79,9 @@ fn spmv_matches_dense_product_over_active_units() {
         let want: Vec<f64> = (0..n)
             .map(|j| {
                 f64::from(y0[j])
-                    + (0..rows).map(|i| f64::from(z[i].max(0.0)) * f64::from(r[i * ldr + j])).sum::<f64>()
+                    + (0..rows)
+                        .map(|i| f64::from(z[i].max(0.0)) * f64::from(r[i * ldr + j]))
+                        .sum::<f64>()
             })
             .collect();
         for isa in Isa::available() {
@@ -77,7 +93,10 @@ fn spmv_matches_dense_product_over_active_units() {
             let mut y = y0.clone();
             spmv(isa, &idx[..nnz], &val[..nnz], &r, ldr, n, &mut y);
             for (j, (&got, &w)) in y.iter().zip(&want).enumerate() {
-                assert!(close(got, w, 1e-5), "{isa:?} {rows}x{n} [{j}]: {got} vs {w}");
+                assert!(
+                    close(got, w, 1e-5),
+                    "{isa:?} {rows}x{n} [{j}]: {got} vs {w}"
+                );
             }
         }
     }
@@ -103,7 +122,13 @@ fn relu_compact_keeps_nan() {
 #[test]
 fn dot_rows_matches_reference() {
     let mut rng = SplitMix64::new(3);
-    for &(m, k, lda) in &[(64usize, 48usize, 320usize), (64, 272, 320), (32, 64, 64), (7, 16, 16), (1, 32, 32)] {
+    for &(m, k, lda) in &[
+        (64usize, 48usize, 320usize),
+        (64, 272, 320),
+        (32, 64, 64),
+        (7, 16, 16),
+        (1, 32, 32),
+    ] {
         let a = rand_vec(&mut rng, m * lda);
         let x = rand_vec(&mut rng, k);
         let y0 = rand_vec(&mut rng, m);
@@ -112,8 +137,14 @@ fn dot_rows_matches_reference() {
             dot_rows(isa, m, k, &a, lda, &x, &mut y);
             for o in 0..m {
                 let w = f64::from(y0[o])
-                    + (0..k).map(|c| f64::from(a[o * lda + c]) * f64::from(x[c])).sum::<f64>();
-                assert!(close(y[o], w, 1e-5), "{isa:?} {m}x{k} [{o}]: {} vs {w}", y[o]);
+                    + (0..k)
+                        .map(|c| f64::from(a[o * lda + c]) * f64::from(x[c]))
+                        .sum::<f64>();
+                assert!(
+                    close(y[o], w, 1e-5),
+                    "{isa:?} {m}x{k} [{o}]: {} vs {w}",
+                    y[o]
+                );
             }
         }
     }
@@ -136,7 +167,9 @@ fn activations_match_libm() {
     assert!(worst[2] < 3e-7, "tanh abs err {}", worst[2]);
     assert!(scalar::exp(f32::NAN).is_nan());
     assert!(scalar::sigmoid(-200.0) < 1e-37 && scalar::sigmoid(-200.0) >= 0.0);
-    assert!(scalar::sigmoid(200.0) == 1.0 && scalar::tanh(200.0) == 1.0 && scalar::tanh(-200.0) == -1.0);
+    assert!(
+        scalar::sigmoid(200.0) == 1.0 && scalar::tanh(200.0) == 1.0 && scalar::tanh(-200.0) == -1.0
+    );
 }
 
 #[test]

@@ -115,21 +115,33 @@ impl ModelMeta {
             return Err(format!("format: {:?}, expected {FORMAT:?}", self.format));
         }
         if self.version != VERSION {
-            return Err(format!("version: {}, this build reads {VERSION}", self.version));
+            return Err(format!(
+                "version: {}, this build reads {VERSION}",
+                self.version
+            ));
         }
-        for (name, v) in [("history_len", self.history_len), ("horizon", self.horizon), ("hidden", self.hidden)] {
+        for (name, v) in [
+            ("history_len", self.history_len),
+            ("horizon", self.horizon),
+            ("hidden", self.hidden),
+        ] {
             if !(1..=4096).contains(&v) {
                 return Err(format!("{name}: {v}, must be in 1..=4096"));
             }
         }
         if !(1..=10_000).contains(&self.period_ms) {
-            return Err(format!("period_ms: {}, must be in 1..=10000", self.period_ms));
+            return Err(format!(
+                "period_ms: {}, must be in 1..=10000",
+                self.period_ms
+            ));
         }
         gate_permutation(&self.gate_order)?;
         for i in 0..CELL_DIM {
             let (lo, hi) = (self.input_min[i], self.input_max[i]);
             if !(lo.is_finite() && hi.is_finite() && hi - lo > 0.0) {
-                return Err(format!("input_min[{i}]/input_max[{i}]: [{lo}, {hi}], need finite min < max"));
+                return Err(format!(
+                    "input_min[{i}]/input_max[{i}]: [{lo}, {hi}], need finite min < max"
+                ));
             }
         }
         let n_out = JOINTS * self.horizon;
@@ -143,7 +155,9 @@ impl ModelMeta {
         for i in 0..n_out {
             let (lo, hi) = (self.output_min[i], self.output_max[i]);
             if !(lo.is_finite() && hi.is_finite() && hi - lo > 0.0) {
-                return Err(format!("output_min[{i}]/output_max[{i}]: [{lo}, {hi}], need finite min < max"));
+                return Err(format!(
+                    "output_min[{i}]/output_max[{i}]: [{lo}, {hi}], need finite min < max"
+                ));
             }
         }
         Ok(())
@@ -166,7 +180,9 @@ pub fn gate_permutation(order: &str) -> Result<[usize; 4], String> {
         }
     }
     if perm.contains(&usize::MAX) {
-        return Err(format!("gate_order: {order:?}, must be a permutation of \"ifgo\""));
+        return Err(format!(
+            "gate_order: {order:?}, must be a permutation of \"ifgo\""
+        ));
     }
     Ok(perm)
 }

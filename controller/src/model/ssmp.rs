@@ -138,7 +138,17 @@ impl SsmpWorkspace {
 
 /// Copies `rows x cols` row-major `src` into `dst` (row stride `ld`), optionally transposed
 /// (then `dst` is `cols x rows`, stride `ld`).
-fn pack(dst: &mut [f32], ld: usize, src: &[f32], rows: usize, cols: usize, transpose: bool, col0: usize, src_ld: usize) {
+#[allow(clippy::too_many_arguments)]
+fn pack(
+    dst: &mut [f32],
+    ld: usize,
+    src: &[f32],
+    rows: usize,
+    cols: usize,
+    transpose: bool,
+    col0: usize,
+    src_ld: usize,
+) {
     for r in 0..rows {
         for c in 0..cols {
             let v = src[r * src_ld + col0 + c];
@@ -306,12 +316,31 @@ impl Ssmp {
     pub fn project_cell(&self, cell: &[f32; CELL_PAD], out: &mut [f32]) {
         let g4 = 4 * self.jp;
         out[..g4].copy_from_slice(&self.b_lstm);
-        kernels::gemm(self.isa, 1, g4, CELL_DIM, 1.0, Lhs::rows(cell, CELL_PAD), &self.wih_t, g4, out, g4);
+        kernels::gemm(
+            self.isa,
+            1,
+            g4,
+            CELL_DIM,
+            1.0,
+            Lhs::rows(cell, CELL_PAD),
+            &self.wih_t,
+            g4,
+            out,
+            g4,
+        );
     }
 
     /// Runs the LSTM over `h` projected cells, oldest first: cell `k` is row
     /// `(first + k) % cap` of `proj` (`cap x 4jp`, a ring). Leaves `F` in `h`.
-    pub fn features(&self, proj: &[f32], cap: usize, first: usize, gates: &mut [f32], c: &mut [f32], h: &mut [f32]) {
+    pub fn features(
+        &self,
+        proj: &[f32],
+        cap: usize,
+        first: usize,
+        gates: &mut [f32],
+        c: &mut [f32],
+        h: &mut [f32],
+    ) {
         let g4 = 4 * self.jp;
         let jp = self.jp;
         c[..jp].fill(0.0);
@@ -321,7 +350,18 @@ impl Ssmp {
             gates[..g4].copy_from_slice(&proj[row * g4..(row + 1) * g4]);
             if k > 0 {
                 // h_0 = 0, so the first cell needs no recurrent product.
-                kernels::gemm(self.isa, 1, g4, jp, 1.0, Lhs::rows(h, jp), &self.whh_t, g4, gates, g4);
+                kernels::gemm(
+                    self.isa,
+                    1,
+                    g4,
+                    jp,
+                    1.0,
+                    Lhs::rows(h, jp),
+                    &self.whh_t,
+                    g4,
+                    gates,
+                    g4,
+                );
             }
             kernels::lstm_cell(self.isa, &gates[..g4], &mut c[..jp], &mut h[..jp]);
         }
@@ -331,7 +371,18 @@ impl Ssmp {
     pub fn history_term(&self, f: &[f32], cg: &mut [f32]) {
         let jp = self.jp;
         cg[..jp].copy_from_slice(&self.g1b);
-        kernels::gemm(self.isa, 1, jp, self.hidden, 1.0, Lhs::rows(f, jp), &self.g1f_t, jp, cg, jp);
+        kernels::gemm(
+            self.isa,
+            1,
+            jp,
+            self.hidden,
+            1.0,
+            Lhs::rows(f, jp),
+            &self.g1f_t,
+            jp,
+            cg,
+            jp,
+        );
     }
 
     /// Forward pass of G from the history term and normalised future inputs; the normalised
@@ -339,15 +390,42 @@ impl Ssmp {
     pub fn g_forward(&self, cg: &[f32], u_norm: &[f32], tape: &mut GTape) {
         let (jp, op, isa) = (self.jp, self.op, self.isa);
         tape.z1.copy_from_slice(&cg[..jp]);
-        kernels::gemm(isa, 1, jp, self.n_in(), 1.0, Lhs::rows(u_norm, self.up), &self.g1u_t, jp, &mut tape.z1, jp);
+        kernels::gemm(
+            isa,
+            1,
+            jp,
+            self.n_in(),
+            1.0,
+            Lhs::rows(u_norm, self.up),
+            &self.g1u_t,
+            jp,
+            &mut tape.z1,
+            jp,
+        );
         tape.nnz1 = kernels::relu_compact(isa, &tape.z1, &mut tape.idx1, &mut tape.val1);
         tape.z2.copy_from_slice(&self.g2b);
         let n1 = tape.nnz1;
-        kernels::spmv(isa, &tape.idx1[..n1], &tape.val1[..n1], &self.g2_t, jp, jp, &mut tape.z2);
+        kernels::spmv(
+            isa,
+            &tape.idx1[..n1],
+            &tape.val1[..n1],
+            &self.g2_t,
+            jp,
+            jp,
+            &mut tape.z2,
+        );
         tape.nnz2 = kernels::relu_compact(isa, &tape.z2, &mut tape.idx2, &mut tape.val2);
         tape.out.copy_from_slice(&self.g3b);
         let n2 = tape.nnz2;
-        kernels::spmv(isa, &tape.idx2[..n2], &tape.val2[..n2], &self.g3_t, op, op, &mut tape.out);
+        kernels::spmv(
+            isa,
+            &tape.idx2[..n2],
+            &tape.val2[..n2],
+            &self.g3_t,
+            op,
+            op,
+            &mut tape.out,
+        );
     }
 
     /// Number of active units in the two hidden layers at the taped point (for profiling).
@@ -362,20 +440,47 @@ impl Ssmp {
         let (jp, op, up, isa) = (self.jp, self.op, self.up, self.isa);
         // Through layer 3 (dense: every output carries gradient).
         tape.ga.fill(0.0);
-        kernels::gemm(isa, 1, jp, op, 1.0, Lhs::rows(g_out, op), &self.g3, jp, &mut tape.ga, jp);
+        kernels::gemm(
+            isa,
+            1,
+            jp,
+            op,
+            1.0,
+            Lhs::rows(g_out, op),
+            &self.g3,
+            jp,
+            &mut tape.ga,
+            jp,
+        );
         // ReLU of layer 2: only active units pass gradient, through their rows of W2.
         let n2 = tape.nnz2;
         for (v, &i) in tape.bval.iter_mut().zip(&tape.idx2[..n2]) {
             *v = tape.ga[i as usize];
         }
         tape.gb.fill(0.0);
-        kernels::spmv(isa, &tape.idx2[..n2], &tape.bval[..n2], &self.g2, jp, jp, &mut tape.gb);
+        kernels::spmv(
+            isa,
+            &tape.idx2[..n2],
+            &tape.bval[..n2],
+            &self.g2,
+            jp,
+            jp,
+            &mut tape.gb,
+        );
         let n1 = tape.nnz1;
         for (v, &i) in tape.bval.iter_mut().zip(&tape.idx1[..n1]) {
             *v = tape.gb[i as usize];
         }
         g_u[..up].fill(0.0);
-        kernels::spmv(isa, &tape.idx1[..n1], &tape.bval[..n1], &self.g1u, up, up, g_u);
+        kernels::spmv(
+            isa,
+            &tape.idx1[..n1],
+            &tape.bval[..n1],
+            &self.g1u,
+            up,
+            up,
+            g_u,
+        );
     }
 
     /// Denormalises a normalised output into the physical N-step change (`3N`, rad).
@@ -388,14 +493,27 @@ impl Ssmp {
     /// Full offline prediction from physical data: `cells` (`h` cells `[X, U]`, oldest first,
     /// cell `k` = `[X_{t-h+1+k}, U_{t-h+k}]`) and future inputs `u` (`4N`). Writes the
     /// predicted change of the joint angles relative to `y_{t-1}` (`3N`, rad) into `dq`.
-    pub fn predict(&self, cells: &[[f32; CELL_DIM]], u: &[f32], ws: &mut SsmpWorkspace, dq: &mut [f32]) {
+    pub fn predict(
+        &self,
+        cells: &[[f32; CELL_DIM]],
+        u: &[f32],
+        ws: &mut SsmpWorkspace,
+        dq: &mut [f32],
+    ) {
         let g4 = 4 * self.jp;
         for (k, cell) in cells.iter().enumerate().take(self.history_len) {
             self.normalize_cell(cell, &mut ws.cell);
             let cell_n = ws.cell;
             self.project_cell(&cell_n, &mut ws.proj[k * g4..(k + 1) * g4]);
         }
-        self.features(&ws.proj, self.history_len, 0, &mut ws.gates, &mut ws.c, &mut ws.h);
+        self.features(
+            &ws.proj,
+            self.history_len,
+            0,
+            &mut ws.gates,
+            &mut ws.c,
+            &mut ws.h,
+        );
         self.history_term(&ws.h, &mut ws.cg);
         self.normalize_future(u, &mut ws.u_norm);
         self.g_forward(&ws.cg, &ws.u_norm, &mut ws.tape);

@@ -92,6 +92,16 @@ impl SsmpWeights {
         ]
     }
 
+    /// The tensor called `name` (see [`names`]), in file layout with gates `ifgo`.
+    #[must_use]
+    pub fn tensor(&self, name: &str) -> Option<&[f32]> {
+        let names = Self::shapes(&self.meta).map(|(n, _)| n);
+        names
+            .iter()
+            .position(|n| *n == name)
+            .map(|i| self.tensors()[i].as_slice())
+    }
+
     fn tensors(&self) -> [&Vec<f32>; 10] {
         [
             &self.lstm_w_ih,
@@ -120,7 +130,7 @@ impl SsmpWeights {
             (0..len).map(|_| rng.symmetric(a)).collect()
         };
         let fan_g1 = (meta.hidden + INPUT_DIM * meta.horizon) as f32;
-        let w = Self {
+        Self {
             lstm_w_ih: draw(0, j),
             lstm_w_hh: draw(1, j),
             lstm_b_ih: draw(2, j),
@@ -137,8 +147,7 @@ impl SsmpWeights {
                 meta.provenance.seed = Some(seed);
                 meta
             },
-        };
-        w
+        }
     }
 
     /// Parses a safetensors buffer against already-parsed metadata; `path` only labels errors.
@@ -147,10 +156,14 @@ impl SsmpWeights {
     /// [`Error::Model`] naming the tensor for a missing or extra tensor, a wrong dtype or shape,
     /// or a non-finite value; or for invalid metadata.
     pub fn from_safetensors(bytes: &[u8], meta: ModelMeta, path: &Path) -> Result<Self, Error> {
-        let err = |message: String| Error::Model { path: path.to_path_buf(), message };
+        let err = |message: String| Error::Model {
+            path: path.to_path_buf(),
+            message,
+        };
         meta.validate().map_err(|m| err(format!("metadata: {m}")))?;
         let perm = gate_permutation(&meta.gate_order).map_err(err)?;
-        let st = SafeTensors::deserialize(bytes).map_err(|e| err(format!("not a safetensors file: {e}")))?;
+        let st = SafeTensors::deserialize(bytes)
+            .map_err(|e| err(format!("not a safetensors file: {e}")))?;
         let shapes = Self::shapes(&meta);
         for name in st.names() {
             if !shapes.iter().any(|(n, _)| n == &name) {
@@ -159,12 +172,20 @@ impl SsmpWeights {
         }
         let mut out: Vec<Vec<f32>> = Vec::with_capacity(shapes.len());
         for (name, shape) in &shapes {
-            let t = st.tensor(name).map_err(|_| err(format!("missing tensor {name:?}")))?;
+            let t = st
+                .tensor(name)
+                .map_err(|_| err(format!("missing tensor {name:?}")))?;
             if t.dtype() != Dtype::F32 {
-                return Err(err(format!("tensor {name:?} has dtype {:?}, expected F32", t.dtype())));
+                return Err(err(format!(
+                    "tensor {name:?} has dtype {:?}, expected F32",
+                    t.dtype()
+                )));
             }
             if t.shape() != shape.as_slice() {
-                return Err(err(format!("tensor {name:?} has shape {:?}, expected {shape:?}", t.shape())));
+                return Err(err(format!(
+                    "tensor {name:?} has shape {:?}, expected {shape:?}",
+                    t.shape()
+                )));
             }
             let v: Vec<f32> = t
                 .data()
@@ -202,13 +223,20 @@ impl SsmpWeights {
     /// [`Error::Io`] for unreadable files, [`Error::Model`] naming the file for everything else.
     pub fn load(weights_path: &Path, meta_path: &Path) -> Result<Self, Error> {
         fn io(path: &Path) -> impl FnOnce(std::io::Error) -> Error + '_ {
-            move |source| Error::Io { path: path.to_path_buf(), source }
+            move |source| Error::Io {
+                path: path.to_path_buf(),
+                source,
+            }
         }
         let meta_text = std::fs::read_to_string(meta_path).map_err(io(meta_path))?;
-        let meta: ModelMeta = serde_json::from_str(&meta_text)
-            .map_err(|e| Error::Model { path: meta_path.to_path_buf(), message: e.to_string() })?;
-        meta.validate()
-            .map_err(|message| Error::Model { path: meta_path.to_path_buf(), message })?;
+        let meta: ModelMeta = serde_json::from_str(&meta_text).map_err(|e| Error::Model {
+            path: meta_path.to_path_buf(),
+            message: e.to_string(),
+        })?;
+        meta.validate().map_err(|message| Error::Model {
+            path: meta_path.to_path_buf(),
+            message,
+        })?;
         let bytes = std::fs::read(weights_path).map_err(io(weights_path))?;
         Self::from_safetensors(&bytes, meta, weights_path)
     }
@@ -218,7 +246,10 @@ impl SsmpWeights {
     /// # Errors
     /// [`Error::Model`] if a tensor's length does not match its shape.
     pub fn to_safetensors(&self) -> Result<Vec<u8>, Error> {
-        let err = |message: String| Error::Model { path: PathBuf::from("<memory>"), message };
+        let err = |message: String| Error::Model {
+            path: PathBuf::from("<memory>"),
+            message,
+        };
         let bytes: Vec<Vec<u8>> = self
             .tensors()
             .iter()
@@ -241,12 +272,19 @@ impl SsmpWeights {
     pub fn save(&self, weights_path: &Path, meta_path: &Path) -> Result<(), Error> {
         let mut meta = self.meta.clone();
         meta.gate_order = "ifgo".to_owned();
-        let json = serde_json::to_string_pretty(&meta)
-            .map_err(|e| Error::Model { path: meta_path.to_path_buf(), message: e.to_string() })?;
+        let json = serde_json::to_string_pretty(&meta).map_err(|e| Error::Model {
+            path: meta_path.to_path_buf(),
+            message: e.to_string(),
+        })?;
         let bytes = self.to_safetensors()?;
-        std::fs::write(weights_path, bytes)
-            .map_err(|source| Error::Io { path: weights_path.to_path_buf(), source })?;
-        std::fs::write(meta_path, json).map_err(|source| Error::Io { path: meta_path.to_path_buf(), source })
+        std::fs::write(weights_path, bytes).map_err(|source| Error::Io {
+            path: weights_path.to_path_buf(),
+            source,
+        })?;
+        std::fs::write(meta_path, json).map_err(|source| Error::Io {
+            path: meta_path.to_path_buf(),
+            source,
+        })
     }
 
     /// A copy with the gate blocks rearranged into `order` (for writing files that test the
@@ -316,16 +354,29 @@ mod tests {
         let e = SsmpWeights::from_safetensors(&bad.to_safetensors().unwrap(), w.meta.clone(), path)
             .unwrap_err()
             .to_string();
-        assert!(e.contains("model.safetensors") && e.contains("g.fc2.weight") && e.contains("NaN"), "{e}");
+        assert!(
+            e.contains("model.safetensors") && e.contains("g.fc2.weight") && e.contains("NaN"),
+            "{e}"
+        );
         let mut other = w.meta.clone();
         other.hidden = 16;
-        let e = SsmpWeights::from_safetensors(&w.to_safetensors().unwrap(), other, path).unwrap_err().to_string();
-        assert!(e.contains("shape") && e.contains("lstm.weight_ih_l0"), "{e}");
-        let e = SsmpWeights::from_safetensors(b"garbage", w.meta.clone(), path).unwrap_err().to_string();
-        assert!(e.contains("not a safetensors"), "{e}");
-        let e = SsmpWeights::load(Path::new("/nonexistent/w"), Path::new("/nonexistent/m.json"))
+        let e = SsmpWeights::from_safetensors(&w.to_safetensors().unwrap(), other, path)
             .unwrap_err()
             .to_string();
+        assert!(
+            e.contains("shape") && e.contains("lstm.weight_ih_l0"),
+            "{e}"
+        );
+        let e = SsmpWeights::from_safetensors(b"garbage", w.meta.clone(), path)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("not a safetensors"), "{e}");
+        let e = SsmpWeights::load(
+            Path::new("/nonexistent/w"),
+            Path::new("/nonexistent/m.json"),
+        )
+        .unwrap_err()
+        .to_string();
         assert!(e.contains("/nonexistent/m.json"), "{e}");
     }
 }

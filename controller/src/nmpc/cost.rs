@@ -69,7 +69,12 @@ mod tests {
     fn gradient_matches_central_differences() {
         let mut rng = SplitMix64::new(3);
         let n = 10;
-        let w = CostWeights { position: [1.0, 2.0, 0.5], velocity: [0.01, 0.03, 0.02], engine_per_krpm2: 0.1, dt_s: 0.02 };
+        let w = CostWeights {
+            position: [1.0, 2.0, 0.5],
+            velocity: [0.01, 0.03, 0.02],
+            engine_per_krpm2: 0.1,
+            dt_s: 0.02,
+        };
         let r: Vec<f32> = (0..3 * n).map(|_| rng.symmetric(1.0)).collect();
         let rv: Vec<f32> = (0..3 * n).map(|_| rng.symmetric(0.5)).collect();
         let y: Vec<f64> = (0..3 * n).map(|_| f64::from(rng.symmetric(1.0))).collect();
@@ -84,9 +89,14 @@ mod tests {
             for i in 0..n {
                 for k in 0..3 {
                     let idx = i * 3 + k;
-                    let prev = if i == 0 { f64::from(y_now[k]) } else { y[idx - 3] };
+                    let prev = if i == 0 {
+                        f64::from(y_now[k])
+                    } else {
+                        y[idx - 3]
+                    };
                     s += f64::from(w.position[k]) * (f64::from(r[idx]) - y[idx]).powi(2);
-                    s += f64::from(w.velocity[k]) * (f64::from(rv[idx]) - (y[idx] - prev) / 0.02).powi(2);
+                    s += f64::from(w.velocity[k])
+                        * (f64::from(rv[idx]) - (y[idx] - prev) / 0.02).powi(2);
                 }
                 s += 0.1 * 1.45f64.powi(2);
             }
@@ -99,7 +109,11 @@ mod tests {
             let jp = j64(&p);
             p[idx] -= 2e-6;
             let fd = (jp - j64(&p)) / 2e-6;
-            assert!((f64::from(g[idx]) - fd).abs() < 1e-3 * fd.abs().max(1.0), "[{idx}] {} vs {fd}", g[idx]);
+            assert!(
+                (f64::from(g[idx]) - fd).abs() < 1e-3 * fd.abs().max(1.0),
+                "[{idx}] {} vs {fd}",
+                g[idx]
+            );
         }
     }
 }

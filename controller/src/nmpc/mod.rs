@@ -261,7 +261,13 @@ impl Nmpc {
         check_model(cfg, w, &cfg.model.metadata_path)?;
         let isa = cfg.isa()?;
         let model = Ssmp::new(w, isa);
-        let (h, n, jp, up, op) = (model.history_len, model.horizon, model.jp, model.up, model.op);
+        let (h, n, jp, up, op) = (
+            model.history_len,
+            model.horizon,
+            model.jp,
+            model.up,
+            model.op,
+        );
         let online = OnlineModel::new(INPUT_DIM * n, CELL_DIM * h, JOINTS * n, &cfg.online, isa);
         let cap = h + n + 2;
         let hist = History {
@@ -409,7 +415,11 @@ impl Nmpc {
     ///
     /// # Errors
     /// A non-finite value.
-    pub fn prefill(&mut self, state: [f32; STATE_DIM], applied: [f32; INPUT_DIM]) -> Result<(), StepError> {
+    pub fn prefill(
+        &mut self,
+        state: [f32; STATE_DIM],
+        applied: [f32; INPUT_DIM],
+    ) -> Result<(), StepError> {
         check_finite("state", &state)?;
         check_finite("applied", &applied)?;
         for _ in 0..=self.h {
@@ -429,7 +439,8 @@ impl Nmpc {
         let mut norm = [0.0; CELL_PAD];
         self.model.normalize_cell(&cell, &mut norm);
         self.hist.cells[s] = norm;
-        self.model.project_cell(&norm, &mut self.hist.proj[s * g4..(s + 1) * g4]);
+        self.model
+            .project_cell(&norm, &mut self.hist.proj[s * g4..(s + 1) * g4]);
         self.hist.q[s] = [state[0], state[1], state[2]];
         self.hist.cg_tick[s] = u64::MAX;
         self.hist.ticks = tick + 1;
@@ -456,33 +467,55 @@ impl Nmpc {
         check_finite("applied", &input.applied)?;
         let (rp, rv) = (input.reference.position_rad, input.reference.velocity_rad_s);
         if rp.len() != n3 {
-            return Err(StepError::ReferenceLength { field: "position_rad", expected: n3, got: rp.len() });
+            return Err(StepError::ReferenceLength {
+                field: "position_rad",
+                expected: n3,
+                got: rp.len(),
+            });
         }
         if rv.len() != n3 {
-            return Err(StepError::ReferenceLength { field: "velocity_rad_s", expected: n3, got: rv.len() });
+            return Err(StepError::ReferenceLength {
+                field: "velocity_rad_s",
+                expected: n3,
+                got: rv.len(),
+            });
         }
         check_finite("reference.position_rad", rp)?;
         check_finite("reference.velocity_rad_s", rv)?;
         if let Some(last) = self.last_now
             && input.now_ns < last
         {
-            return Err(StepError::ClockBackwards { now_ns: input.now_ns, last_ns: last });
+            return Err(StepError::ClockBackwards {
+                now_ns: input.now_ns,
+                last_ns: last,
+            });
         }
         self.last_now = Some(input.now_ns);
         self.now_ns = input.now_ns;
         self.record(&input.state, &input.applied);
         let have = self.hist.ticks.min(self.hist.cap as u64) as usize;
         if have < self.h + 1 {
-            return Err(StepError::HistoryNotReady { have, need: self.h + 1 });
+            return Err(StepError::HistoryNotReady {
+                have,
+                need: self.h + 1,
+            });
         }
         self.r_pos.copy_from_slice(rp);
         self.r_vel.copy_from_slice(rv);
         let t = self.hist.ticks - 1;
         let (h, jp) = (self.h, self.jp);
         let first = self.hist.slot(t + 1 - h as u64);
-        self.model.features(&self.hist.proj, self.hist.cap, first, &mut self.gates, &mut self.c, &mut self.feat);
+        self.model.features(
+            &self.hist.proj,
+            self.hist.cap,
+            first,
+            &mut self.gates,
+            &mut self.c,
+            &mut self.feat,
+        );
         let s = self.hist.slot(t);
-        self.model.history_term(&self.feat, &mut self.hist.cg[s * jp..(s + 1) * jp]);
+        self.model
+            .history_term(&self.feat, &mut self.hist.cg[s * jp..(s + 1) * jp]);
         self.hist.cg_tick[s] = t;
         self.y_now = self.hist.q[s];
         self.y_prev = self.hist.q[self.hist.slot(t - 1)];
@@ -511,11 +544,13 @@ impl Nmpc {
         self.sample.fill(0.0);
         for i in 0..self.n {
             let cell = &self.hist.cells[self.hist.slot(s + 1 + i as u64)];
-            self.sample[i * INPUT_DIM..(i + 1) * INPUT_DIM].copy_from_slice(&cell[STATE_DIM..CELL_DIM]);
+            self.sample[i * INPUT_DIM..(i + 1) * INPUT_DIM]
+                .copy_from_slice(&cell[STATE_DIM..CELL_DIM]);
         }
         Self::gather_window(&self.hist, h, s, &mut self.sample[up..]);
         let cg = &self.hist.cg[ss * jp..(ss + 1) * jp];
-        self.model.g_forward(cg, &self.sample[..up], &mut self.g_tape);
+        self.model
+            .g_forward(cg, &self.sample[..up], &mut self.g_tape);
         let q0 = self.hist.q[self.hist.slot(s - 1)];
         let n3 = JOINTS * self.n;
         for i in 0..self.n {
@@ -540,10 +575,15 @@ impl Nmpc {
         let n3 = JOINTS * self.n;
         let cg_s = self.hist.slot(self.hist.ticks - 1) * self.jp;
         self.model.normalize_future(&self.u, &mut self.u_norm);
-        self.model.g_forward(&self.hist.cg[cg_s..cg_s + self.jp], &self.u_norm, &mut self.g_tape);
+        self.model.g_forward(
+            &self.hist.cg[cg_s..cg_s + self.jp],
+            &self.u_norm,
+            &mut self.g_tape,
+        );
         self.z.copy_from_slice(&self.g_tape.out);
         if self.use_h {
-            self.online.forward(&self.ch, &self.u_norm, &mut self.h_tape);
+            self.online
+                .forward(&self.ch, &self.u_norm, &mut self.h_tape);
             for (z, &hz) in self.z.iter_mut().zip(self.h_tape.out.iter()) {
                 *z += hz;
             }
@@ -555,10 +595,25 @@ impl Nmpc {
             }
         }
         if !self.pred.iter().all(|v| v.is_finite()) {
-            return Err(StepError::NonFinite { stage: "prediction" });
+            return Err(StepError::NonFinite {
+                stage: "prediction",
+            });
         }
-        let g = if grad { Some(&mut self.g_y[..n3]) } else { None };
-        let j = cost::evaluate(&self.cost, &self.pred, &self.y_now, &self.r_pos, &self.r_vel, &self.u[3..], INPUT_DIM, g);
+        let g = if grad {
+            Some(&mut self.g_y[..n3])
+        } else {
+            None
+        };
+        let j = cost::evaluate(
+            &self.cost,
+            &self.pred,
+            &self.y_now,
+            &self.r_pos,
+            &self.r_vel,
+            &self.u[3..],
+            INPUT_DIM,
+            g,
+        );
         if !j.is_finite() {
             return Err(StepError::NonFinite { stage: "cost" });
         }
@@ -609,9 +664,17 @@ impl Nmpc {
         let mut eta = [0.0f32; JOINTS];
         for k in 0..JOINTS {
             let e = (self.r_pos[k] - self.y_now[k]).abs();
-            eta[k] = if e >= self.threshold { self.eta } else { self.eta * e };
+            eta[k] = if e >= self.threshold {
+                self.eta
+            } else {
+                self.eta * e
+            };
         }
-        let scale = [self.model.input_scale(0), self.model.input_scale(1), self.model.input_scale(2)];
+        let scale = [
+            self.model.input_scale(0),
+            self.model.input_scale(1),
+            self.model.input_scale(2),
+        ];
         let mut initial = f32::NAN;
         let mut termination = Termination::IterationLimit;
         let mut iterations = 0;
@@ -654,10 +717,15 @@ impl Nmpc {
     pub fn solve(&mut self) -> Result<&Solution, StepError> {
         if !self.ready {
             let have = self.hist.ticks.min(self.hist.cap as u64) as usize;
-            return Err(StepError::HistoryNotReady { have, need: self.h + 1 });
+            return Err(StepError::HistoryNotReady {
+                have,
+                need: self.h + 1,
+            });
         }
         self.ready = false;
-        let cooldown_active = self.last_switch.is_some_and(|t| self.now_ns.saturating_sub(t) < self.cooldown_ns);
+        let cooldown_active = self
+            .last_switch
+            .is_some_and(|t| self.now_ns.saturating_sub(t) < self.cooldown_ns);
         let current = self.gear;
         let mut gear_costs = [None; 3];
         let warm = self.init_sequence();
@@ -741,10 +809,19 @@ impl Nmpc {
                 return Err(StepError::NonFinite { stage: "command" });
             }
             if !(self.valve_min[k]..=self.valve_max[k]).contains(&v) {
-                return Err(StepError::OutOfRange { index: k, value: v, min: self.valve_min[k], max: self.valve_max[k] });
+                return Err(StepError::OutOfRange {
+                    index: k,
+                    value: v,
+                    min: self.valve_min[k],
+                    max: self.valve_max[k],
+                });
             }
         }
-        Ok(Command { valves, engine_rpm, gear })
+        Ok(Command {
+            valves,
+            engine_rpm,
+            gear,
+        })
     }
 
     /// Phase 3 of a tick: the online update of H (see [`OnlineModel::train`]).
@@ -767,12 +844,21 @@ impl Nmpc {
     ///
     /// # Errors
     /// Without a prepared tick, or for non-finite results.
-    pub fn cost_gradient(&mut self, valves: &[f32], gear: Gear, grad: &mut [f32]) -> Result<f32, StepError> {
+    pub fn cost_gradient(
+        &mut self,
+        valves: &[f32],
+        gear: Gear,
+        grad: &mut [f32],
+    ) -> Result<f32, StepError> {
         if !self.ready {
-            return Err(StepError::HistoryNotReady { have: 0, need: self.h + 1 });
+            return Err(StepError::HistoryNotReady {
+                have: 0,
+                need: self.h + 1,
+            });
         }
         for i in 0..self.n {
-            self.u[i * INPUT_DIM..i * INPUT_DIM + JOINTS].copy_from_slice(&valves[i * JOINTS..(i + 1) * JOINTS]);
+            self.u[i * INPUT_DIM..i * INPUT_DIM + JOINTS]
+                .copy_from_slice(&valves[i * JOINTS..(i + 1) * JOINTS]);
         }
         self.set_gear(gear);
         let j = self.eval(true)?;

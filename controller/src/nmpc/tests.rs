@@ -11,7 +11,10 @@ const DT_NS: u64 = 20_000_000;
 
 fn random_setup(h: usize, n: usize, j: usize, seed: u64) -> (ControllerConfig, SsmpWeights) {
     let mut cfg = ControllerConfig::for_dims(h, n, j);
-    cfg.online = OnlineConfig { init_scale: 1.0, ..OnlineConfig::with_learning_rate(0.01) };
+    cfg.online = OnlineConfig {
+        init_scale: 1.0,
+        ..OnlineConfig::with_learning_rate(0.01)
+    };
     (cfg, SsmpWeights::random(ModelMeta::new(h, n, j, 20), seed))
 }
 
@@ -20,11 +23,22 @@ fn random_state(rng: &mut SplitMix64) -> [f32; STATE_DIM] {
 }
 
 fn random_applied(rng: &mut SplitMix64) -> [f32; INPUT_DIM] {
-    [rng.symmetric(1.0), rng.symmetric(1.0), rng.symmetric(1.0), 1150.0 + 300.0 * rng.below(3) as f32]
+    [
+        rng.symmetric(1.0),
+        rng.symmetric(1.0),
+        rng.symmetric(1.0),
+        1150.0 + 300.0 * rng.below(3) as f32,
+    ]
 }
 
 /// Runs `ticks` prepare + solve + learn steps on random measurements; returns the raw cells.
-fn drive(c: &mut Nmpc, rng: &mut SplitMix64, ticks: usize, r_pos: &[f32], r_vel: &[f32]) -> Vec<[f32; CELL_DIM]> {
+fn drive(
+    c: &mut Nmpc,
+    rng: &mut SplitMix64,
+    ticks: usize,
+    r_pos: &[f32],
+    r_vel: &[f32],
+) -> Vec<[f32; CELL_DIM]> {
     let mut cells = Vec::new();
     for k in 0..ticks {
         let state = random_state(rng);
@@ -37,7 +51,10 @@ fn drive(c: &mut Nmpc, rng: &mut SplitMix64, ticks: usize, r_pos: &[f32], r_vel:
             now_ns: c.last_now.map_or(0, |t| t + DT_NS),
             state,
             applied,
-            reference: Reference { position_rad: r_pos, velocity_rad_s: r_vel },
+            reference: Reference {
+                position_rad: r_pos,
+                velocity_rad_s: r_vel,
+            },
         };
         match c.step(&input) {
             Ok(_) => {
@@ -59,31 +76,69 @@ fn warm_up_bad_inputs_and_clock() {
         now_ns: 0,
         state: [0.0; STATE_DIM],
         applied: [0.0, 0.0, 0.0, 1150.0],
-        reference: Reference { position_rad: &r, velocity_rad_s: &r },
+        reference: Reference {
+            position_rad: &r,
+            velocity_rad_s: &r,
+        },
     };
     for k in 0..c.warm_up_ticks() - 1 {
         input.now_ns = k as u64 * DT_NS;
-        assert!(matches!(c.step(&input), Err(StepError::HistoryNotReady { need: 5, .. })));
+        assert!(matches!(
+            c.step(&input),
+            Err(StepError::HistoryNotReady { need: 5, .. })
+        ));
     }
     input.now_ns += DT_NS;
     assert!(c.step(&input).is_ok());
     let short = vec![0.0; 8];
-    let bad = TickInput { reference: Reference { position_rad: &short, velocity_rad_s: &r }, ..input };
-    assert!(matches!(c.step(&bad), Err(StepError::ReferenceLength { expected: 9, got: 8, .. })));
+    let bad = TickInput {
+        reference: Reference {
+            position_rad: &short,
+            velocity_rad_s: &r,
+        },
+        ..input
+    };
+    assert!(matches!(
+        c.step(&bad),
+        Err(StepError::ReferenceLength {
+            expected: 9,
+            got: 8,
+            ..
+        })
+    ));
     let mut nan = input;
     nan.state[4] = f32::NAN;
-    assert_eq!(c.step(&nan).unwrap_err(), StepError::NonFiniteInput { field: "state", index: 4 });
+    assert_eq!(
+        c.step(&nan).unwrap_err(),
+        StepError::NonFiniteInput {
+            field: "state",
+            index: 4
+        }
+    );
     let mut inf_ref = r.clone();
     inf_ref[2] = f32::INFINITY;
-    let bad = TickInput { reference: Reference { position_rad: &r, velocity_rad_s: &inf_ref }, ..input };
-    assert!(matches!(c.step(&bad), Err(StepError::NonFiniteInput { index: 2, .. })));
+    let bad = TickInput {
+        reference: Reference {
+            position_rad: &r,
+            velocity_rad_s: &inf_ref,
+        },
+        ..input
+    };
+    assert!(matches!(
+        c.step(&bad),
+        Err(StepError::NonFiniteInput { index: 2, .. })
+    ));
     let mut back = input;
     back.now_ns -= 1;
-    assert!(matches!(c.step(&back), Err(StepError::ClockBackwards { .. })));
+    assert!(matches!(
+        c.step(&back),
+        Err(StepError::ClockBackwards { .. })
+    ));
     assert!(c.solve().is_err(), "no solve without a prepared tick");
     // prefill makes a fresh controller ready at once.
     let mut c = Nmpc::new(&cfg, &w).unwrap();
-    c.prefill([0.0; STATE_DIM], [0.0, 0.0, 0.0, 1150.0]).unwrap();
+    c.prefill([0.0; STATE_DIM], [0.0, 0.0, 0.0, 1150.0])
+        .unwrap();
     assert!(c.step(&input).is_ok());
 }
 
@@ -99,6 +154,7 @@ fn model_mismatch_names_the_field() {
     assert!(e.contains("gears.rpm[2]"), "{e}");
 }
 
+#[allow(clippy::too_many_arguments)]
 /// f64 cost of valve sequence `v` (physical, `3N`) at `rpm`, through the reference models.
 fn reference_cost(
     w: &SsmpWeights,
@@ -123,7 +179,11 @@ fn reference_cost(
     }
     let lo = |c: usize| f64::from(w.meta.input_min[c]);
     let span = |c: usize| f64::from(w.meta.input_max[c]) - lo(c);
-    let u_n: Vec<f64> = u.iter().enumerate().map(|(i, &x)| (x - lo(9 + i % 4)) / span(9 + i % 4)).collect();
+    let u_n: Vec<f64> = u
+        .iter()
+        .enumerate()
+        .map(|(i, &x)| (x - lo(9 + i % 4)) / span(9 + i % 4))
+        .collect();
     let mut z = reference::g(w, &f, &u_n);
     if let Some(rh) = rh {
         let mut x = vec![0.0; rh.inp];
@@ -141,12 +201,19 @@ fn reference_cost(
     let y_now = &cells[cells.len() - 1];
     let nc = &cfg.nmpc;
     let mut j = 0.0;
-    let mut prev = [f64::from(y_now[0]), f64::from(y_now[1]), f64::from(y_now[2])];
+    let mut prev = [
+        f64::from(y_now[0]),
+        f64::from(y_now[1]),
+        f64::from(y_now[2]),
+    ];
     for i in 0..n {
         let mut y = [0.0; 3];
         for k in 0..JOINTS {
             let idx = i * JOINTS + k;
-            let (mn, mx) = (f64::from(w.meta.output_min[idx]), f64::from(w.meta.output_max[idx]));
+            let (mn, mx) = (
+                f64::from(w.meta.output_min[idx]),
+                f64::from(w.meta.output_max[idx]),
+            );
             y[k] = f64::from(y_prev[k]) + z[idx] * (mx - mn) + mn;
             let vel = (y[k] - prev[k]) / 0.02;
             j += f64::from(nc.position_weight[k]) * (f64::from(r_pos[idx]) - y[k]).powi(2);
@@ -186,7 +253,10 @@ fn cost_gradient_matches_central_differences() {
                 now_ns: 10_000 * DT_NS,
                 state,
                 applied,
-                reference: Reference { position_rad: &r_pos, velocity_rad_s: &r_vel },
+                reference: Reference {
+                    position_rad: &r_pos,
+                    velocity_rad_s: &r_vel,
+                },
             };
             c.prepare(&input).unwrap();
             let rh = with_h.then(|| RefH::from_model(c.online()));
@@ -196,7 +266,10 @@ fn cost_gradient_matches_central_differences() {
             let v64: Vec<f64> = v.iter().map(|&x| f64::from(x)).collect();
             let rpm = cfg.gears.rpm[1];
             let j64 = reference_cost(&w, rh.as_ref(), &cfg, &cells, &v64, rpm, &r_pos, &r_vel);
-            assert!((f64::from(j32) - j64).abs() < 1e-4 * j64, "{isa:?} J {j32} vs {j64}");
+            assert!(
+                (f64::from(j32) - j64).abs() < 1e-4 * j64,
+                "{isa:?} J {j32} vs {j64}"
+            );
             let eps = 1e-6;
             let fd: Vec<f64> = (0..3 * n)
                 .map(|i| {
@@ -210,7 +283,10 @@ fn cost_gradient_matches_central_differences() {
                 .collect();
             let an: Vec<f64> = g.iter().map(|&x| f64::from(x)).collect();
             let err = reference::rel_err(&an, &fd);
-            assert!(err < 1e-5, "{isa:?} h{h} N{n} j{j} H={with_h}: cost gradient rel err {err}");
+            assert!(
+                err < 1e-5,
+                "{isa:?} h{h} N{n} j{j} H={with_h}: cost gradient rel err {err}"
+            );
             // And against f32 differences of the runtime's own cost. Without kink filtering
             // (G's own check filters them) a step that crosses a ReLU kink costs a few 1e-3.
             let e32 = 1e-2f32;
@@ -226,7 +302,10 @@ fn cost_gradient_matches_central_differences() {
                 })
                 .collect();
             let err32 = reference::rel_err(&an, &fd32);
-            assert!(err32 < 5e-3, "{isa:?} h{h} N{n} j{j}: f32 FD rel err {err32}");
+            assert!(
+                err32 < 5e-3,
+                "{isa:?} h{h} N{n} j{j}: f32 FD rel err {err32}"
+            );
         }
     }
 }
@@ -246,7 +325,9 @@ fn residual_samples_are_actual_change_minus_offline_prediction() {
     let t = cells.len() - 1;
     let s = t - n;
     let window = &cells[s + 1 - h..=s];
-    let applied: Vec<f32> = (0..n).flat_map(|i| cells[s + 1 + i][STATE_DIM..].to_vec()).collect();
+    let applied: Vec<f32> = (0..n)
+        .flat_map(|i| cells[s + 1 + i][STATE_DIM..].to_vec())
+        .collect();
     let offline = reference::predict(&w, window, &applied);
     let (x, target) = c.online().sample(0).unwrap();
     for i in 0..n {
@@ -255,7 +336,11 @@ fn residual_samples_are_actual_change_minus_offline_prediction() {
             let actual = f64::from(cells[s + 1 + i][k] - cells[s - 1][k]);
             let span = f64::from(w.meta.output_max[idx] - w.meta.output_min[idx]);
             let want = (actual - offline[idx]) / span;
-            assert!((f64::from(target[idx]) - want).abs() < 1e-5, "target[{idx}] {} vs {want}", target[idx]);
+            assert!(
+                (f64::from(target[idx]) - want).abs() < 1e-5,
+                "target[{idx}] {} vs {want}",
+                target[idx]
+            );
         }
     }
     // Its input: the applied inputs (normalised), then the window.
@@ -287,15 +372,24 @@ fn gd_reduces_cost_stays_in_the_box_and_reports_status() {
     cfg.nmpc.error_threshold_rad = 0.0;
     let mut c = Nmpc::new(&cfg, &w).unwrap();
     let mut rng = SplitMix64::new(6);
-    let r_pos: Vec<f32> = (0..3 * n).map(|i| if i % 3 == 1 { 2.0 } else { -2.0 }).collect();
+    let r_pos: Vec<f32> = (0..3 * n)
+        .map(|i| if i % 3 == 1 { 2.0 } else { -2.0 })
+        .collect();
     let r_vel = vec![0.0; 3 * n];
     drive(&mut c, &mut rng, h + 1, &r_pos, &r_vel);
     let sol = *c.solution().unwrap();
     assert_eq!(sol.status.iterations, 30);
     assert_eq!(sol.status.termination, Termination::IterationLimit);
-    assert!(sol.status.final_cost <= sol.status.initial_cost, "{:?}", sol.status);
+    assert!(
+        sol.status.final_cost <= sol.status.initial_cost,
+        "{:?}",
+        sol.status
+    );
     for (k, &v) in sol.command.valves.iter().enumerate() {
-        assert!((cfg.nmpc.valve_min[k]..=cfg.nmpc.valve_max[k]).contains(&v), "valve {k} = {v}");
+        assert!(
+            (cfg.nmpc.valve_min[k]..=cfg.nmpc.valve_max[k]).contains(&v),
+            "valve {k} = {v}"
+        );
     }
     for (i, &v) in c.sequence().iter().enumerate() {
         let k = i % INPUT_DIM;
@@ -339,7 +433,10 @@ fn adaptive_step_shrinks_near_the_reference() {
         now_ns: 0,
         state,
         applied: [0.0, 0.0, 0.0, 1150.0],
-        reference: Reference { position_rad: &r_pos, velocity_rad_s: &r_vel },
+        reference: Reference {
+            position_rad: &r_pos,
+            velocity_rad_s: &r_vel,
+        },
     };
     let sol = *c.step(&input).unwrap();
     assert_eq!(sol.command.valves, [0.0; 3]);
@@ -355,7 +452,18 @@ fn gear_model(n: usize) -> (ControllerConfig, SsmpWeights) {
     meta.output_min = vec![-1.0; JOINTS * n];
     meta.output_max = vec![1.0; JOINTS * n];
     let mut w = SsmpWeights::random(meta, 0);
-    for t in [&mut w.lstm_w_ih, &mut w.lstm_w_hh, &mut w.lstm_b_ih, &mut w.lstm_b_hh, &mut w.g1_w, &mut w.g1_b, &mut w.g2_w, &mut w.g2_b, &mut w.g3_w, &mut w.g3_b] {
+    for t in [
+        &mut w.lstm_w_ih,
+        &mut w.lstm_w_hh,
+        &mut w.lstm_b_ih,
+        &mut w.lstm_b_hh,
+        &mut w.g1_w,
+        &mut w.g1_b,
+        &mut w.g2_w,
+        &mut w.g2_b,
+        &mut w.g3_w,
+        &mut w.g3_b,
+    ] {
         t.fill(0.0);
     }
     let ld = j + INPUT_DIM * n;
@@ -399,7 +507,10 @@ fn gear_tick(c: &mut Nmpc, now_ns: u64, q: [f32; 3], target: [f32; 3]) -> Soluti
         now_ns,
         state,
         applied: [0.0, 0.0, 0.0, 1150.0],
-        reference: Reference { position_rad: &r_pos, velocity_rad_s: &r_vel },
+        reference: Reference {
+            position_rad: &r_pos,
+            velocity_rad_s: &r_vel,
+        },
     };
     *c.step(&input).unwrap()
 }
@@ -411,7 +522,11 @@ fn gear_high_when_far_low_at_rest_and_cooldown_respected() {
         cfg.nmpc.gear_search = search;
         let mut c = Nmpc::new(&cfg, &w).unwrap();
         let q = [0.1, 0.2, -1.0];
-        c.prefill([q[0], q[1], q[2], 0.0, 0.0, 0.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 1150.0]).unwrap();
+        c.prefill(
+            [q[0], q[1], q[2], 0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
+            [0.0, 0.0, 0.0, 1150.0],
+        )
+        .unwrap();
         // At rest on the target: lowest gear.
         let s = gear_tick(&mut c, 0, q, q);
         assert_eq!(s.command.gear, Gear::Low, "{search:?} {:?}", s.status);
@@ -447,7 +562,8 @@ fn gear_margin_suppresses_small_gains() {
     cfg.nmpc.gear_switch_margin = 0.9;
     let mut c = Nmpc::new(&cfg, &w).unwrap();
     let q = [0.0; 3];
-    c.prefill([0.0; STATE_DIM], [0.0, 0.0, 0.0, 1150.0]).unwrap();
+    c.prefill([0.0; STATE_DIM], [0.0, 0.0, 0.0, 1150.0])
+        .unwrap();
     let s = gear_tick(&mut c, 0, q, [0.05, 0.05, 0.05]);
     assert_eq!(s.command.gear, Gear::Low, "{:?}", s.status);
 }
@@ -459,12 +575,18 @@ fn warm_start_starts_from_the_shifted_solution() {
     cfg.nmpc.max_iterations = 3;
     let mut c = Nmpc::new(&cfg, &w).unwrap();
     let q = [0.0; 3];
-    c.prefill([0.0; STATE_DIM], [0.0, 0.0, 0.0, 1150.0]).unwrap();
+    c.prefill([0.0; STATE_DIM], [0.0, 0.0, 0.0, 1150.0])
+        .unwrap();
     let s1 = gear_tick(&mut c, 0, q, [0.3, -0.3, 0.3]);
     assert!(!s1.status.warm_started);
     let s2 = gear_tick(&mut c, DT_NS, q, [0.3, -0.3, 0.3]);
     assert!(s2.status.warm_started);
-    assert!(s2.status.initial_cost < s1.status.initial_cost, "{:?} vs {:?}", s2.status, s1.status);
+    assert!(
+        s2.status.initial_cost < s1.status.initial_cost,
+        "{:?} vs {:?}",
+        s2.status,
+        s1.status
+    );
     c.start_task();
     let s3 = gear_tick(&mut c, 2 * DT_NS, q, [0.3, -0.3, 0.3]);
     assert!(!s3.status.warm_started);
@@ -492,7 +614,12 @@ fn online_model_learns_a_constant_disturbance() {
     let mut last_loss = f32::NAN;
     for k in 0..400u64 {
         // Next state from the model's own one-step prediction plus the drift.
-        let applied = [rng.symmetric(0.5), rng.symmetric(0.5), rng.symmetric(0.5), 1450.0];
+        let applied = [
+            rng.symmetric(0.5),
+            rng.symmetric(0.5),
+            rng.symmetric(0.5),
+            1450.0,
+        ];
         let q = if cells.len() > h {
             let window = &cells[cells.len() - h..];
             let mut u = vec![0.0; INPUT_DIM * n];
@@ -513,7 +640,15 @@ fn online_model_learns_a_constant_disturbance() {
         cell[..STATE_DIM].copy_from_slice(&state);
         cell[STATE_DIM..].copy_from_slice(&applied);
         cells.push(cell);
-        let input = TickInput { now_ns: k * DT_NS, state, applied, reference: Reference { position_rad: &r, velocity_rad_s: &r } };
+        let input = TickInput {
+            now_ns: k * DT_NS,
+            state,
+            applied,
+            reference: Reference {
+                position_rad: &r,
+                velocity_rad_s: &r,
+            },
+        };
         if c.prepare(&input).is_ok() {
             let st = c.learn();
             if st.outcome == crate::online::TrainOutcome::Trained {

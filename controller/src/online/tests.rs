@@ -37,7 +37,13 @@ fn to64(v: &[f32]) -> Vec<f64> {
 fn forward_and_vjp_match_reference() {
     let mut rng = SplitMix64::new(9);
     for isa in Isa::available() {
-        let m = OnlineModel::new(N_U, N_HIST, N_OUT, &cfg(BatchSelection::Latest, 10, 0.01), isa);
+        let m = OnlineModel::new(
+            N_U,
+            N_HIST,
+            N_OUT,
+            &cfg(BatchSelection::Latest, 10, 0.01),
+            isa,
+        );
         let r = RefH::from_model(&m);
         let mut tape = m.tape();
         let mut ch = AlignedBuf::zeros(m.hidden_len());
@@ -45,10 +51,15 @@ fn forward_and_vjp_match_reference() {
         m.predict(&x, &mut ch, &mut tape);
         let (_, _, want) = r.forward(&to64(&x));
         for i in 0..N_OUT {
-            assert!((f64::from(tape.out[i]) - want[i]).abs() < 1e-5, "{isa:?} out[{i}]");
+            assert!(
+                (f64::from(tape.out[i]) - want[i]).abs() < 1e-5,
+                "{isa:?} out[{i}]"
+            );
         }
         // VJP on the future-input part against f64 central differences.
-        let g_out: Vec<f32> = (0..m.output_len()).map(|i| if i < N_OUT { rng.symmetric(1.0) } else { 0.0 }).collect();
+        let g_out: Vec<f32> = (0..m.output_len())
+            .map(|i| if i < N_OUT { rng.symmetric(1.0) } else { 0.0 })
+            .collect();
         let mut g_u = AlignedBuf::zeros(m.history_offset());
         m.vjp(&mut tape, &g_out, &mut g_u);
         let x64 = to64(&x);
@@ -61,7 +72,10 @@ fn forward_and_vjp_match_reference() {
             let (_, _, op) = r.forward(&a);
             a[i] -= 2.0 * eps;
             let (_, _, om) = r.forward(&a);
-            let fd: f64 = (0..N_OUT).map(|o| (op[o] - om[o]) * f64::from(g_out[o])).sum::<f64>() / (2.0 * eps);
+            let fd: f64 = (0..N_OUT)
+                .map(|o| (op[o] - om[o]) * f64::from(g_out[o]))
+                .sum::<f64>()
+                / (2.0 * eps);
             worst = worst.max((fd - f64::from(g_u[i])).abs());
             norm = norm.max(fd.abs());
         }
@@ -96,7 +110,11 @@ fn one_sgd_step_is_the_loss_gradient() {
         let st = m.train();
         assert_eq!(st.outcome, TrainOutcome::Trained);
         let l0 = before.loss(&batch_x, &batch_t, N_OUT);
-        assert!((f64::from(st.loss_first) - l0).abs() < 1e-4 * l0.max(1.0), "{selection:?}: loss {} vs {l0}", st.loss_first);
+        assert!(
+            (f64::from(st.loss_first) - l0).abs() < 1e-4 * l0.max(1.0),
+            "{selection:?}: loss {} vs {l0}",
+            st.loss_first
+        );
         let after = RefH::from_model(&m);
         let mut max_err = 0.0f64;
         let mut max_g = 0.0f64;
@@ -117,7 +135,10 @@ fn one_sgd_step_is_the_loss_gradient() {
             }
         }
         assert!(max_g > 0.0);
-        assert!(max_err <= 1e-3 * max_g + 1e-4, "{selection:?}: gradient err {max_err} (max |g| {max_g})");
+        assert!(
+            max_err <= 1e-3 * max_g + 1e-4,
+            "{selection:?}: gradient err {max_err} (max |g| {max_g})"
+        );
     }
 }
 
@@ -125,7 +146,13 @@ fn one_sgd_step_is_the_loss_gradient() {
 fn gram_path_equals_direct_sgd_over_ten_loops() {
     let mut rng = SplitMix64::new(11);
     for isa in Isa::available() {
-        let mut m = OnlineModel::new(N_U, N_HIST, N_OUT, &cfg(BatchSelection::Latest, 10, 0.05), isa);
+        let mut m = OnlineModel::new(
+            N_U,
+            N_HIST,
+            N_OUT,
+            &cfg(BatchSelection::Latest, 10, 0.05),
+            isa,
+        );
         let mut xs = Vec::new();
         let mut ts = Vec::new();
         for _ in 0..20 {
@@ -146,8 +173,14 @@ fn gram_path_equals_direct_sgd_over_ten_loops() {
         let got = RefH::from_model(&m);
         for k in 0..6 {
             let scale = r.w[k].iter().fold(0.0f64, |a, &b| a.max(b.abs()));
-            let err = got.w[k].iter().zip(&r.w[k]).fold(0.0f64, |a, (&x, &y)| a.max((x - y).abs()));
-            assert!(err < 1e-5 * scale.max(1.0), "{isa:?} parameter {k}: err {err}");
+            let err = got.w[k]
+                .iter()
+                .zip(&r.w[k])
+                .fold(0.0f64, |a, (&x, &y)| a.max((x - y).abs()));
+            assert!(
+                err < 1e-5 * scale.max(1.0),
+                "{isa:?} parameter {k}: err {err}"
+            );
         }
         let l10 = r.loss(&bx, &bt, N_OUT);
         assert!(l10 < l0, "SGD must reduce the batch loss: {l0} -> {l10}");
@@ -158,7 +191,13 @@ fn gram_path_equals_direct_sgd_over_ten_loops() {
 #[test]
 fn waits_for_a_full_batch_resets_and_recovers_from_divergence() {
     let mut rng = SplitMix64::new(12);
-    let mut m = OnlineModel::new(N_U, N_HIST, N_OUT, &cfg(BatchSelection::Latest, 10, 1.0), Isa::detect());
+    let mut m = OnlineModel::new(
+        N_U,
+        N_HIST,
+        N_OUT,
+        &cfg(BatchSelection::Latest, 10, 1.0),
+        Isa::detect(),
+    );
     let initial: Vec<Vec<f32>> = m.parameters().iter().map(|p| p.to_vec()).collect();
     for _ in 0..15 {
         let (x, t) = random_sample(&m, &mut rng);
@@ -173,6 +212,15 @@ fn waits_for_a_full_batch_resets_and_recovers_from_divergence() {
     let now: Vec<Vec<f32>> = m.parameters().iter().map(|p| p.to_vec()).collect();
     assert_eq!(now, initial, "reset restores the seeded initial weights");
     assert_eq!(m.samples(), 0);
-    let mut off = OnlineModel::new(N_U, N_HIST, N_OUT, &OnlineConfig { enabled: false, ..cfg(BatchSelection::Latest, 10, 1.0) }, Isa::detect());
+    let mut off = OnlineModel::new(
+        N_U,
+        N_HIST,
+        N_OUT,
+        &OnlineConfig {
+            enabled: false,
+            ..cfg(BatchSelection::Latest, 10, 1.0)
+        },
+        Isa::detect(),
+    );
     assert_eq!(off.train().outcome, TrainOutcome::Disabled);
 }

@@ -42,7 +42,10 @@ fn predict_matches_f64_reference_on_every_isa() {
                 let want = reference::predict(&w, &cells, &u);
                 for (i, (&a, &b)) in dq.iter().zip(&want).enumerate() {
                     // Outputs span 0.4 rad; 1e-5 of normalised output is 4e-6 rad.
-                    assert!((f64::from(a) - b).abs() < 4e-6, "{isa:?} h{h} N{n} j{j} [{i}]: {a} vs {b}");
+                    assert!(
+                        (f64::from(a) - b).abs() < 4e-6,
+                        "{isa:?} h{h} N{n} j{j} [{i}]: {a} vs {b}"
+                    );
                 }
             }
         }
@@ -69,7 +72,10 @@ fn g_vjp_matches_central_differences() {
             for _ in 0..50 {
                 let (cells, u) = random_inputs(&w, &mut rng);
                 model.predict(&cells, &u, &mut ws, &mut dq);
-                let margin = ws.tape.z1[..j].iter().chain(&ws.tape.z2[..j]).fold(f32::MAX, |m, z| m.min(z.abs()));
+                let margin = ws.tape.z1[..j]
+                    .iter()
+                    .chain(&ws.tape.z2[..j])
+                    .fold(f32::MAX, |m, z| m.min(z.abs()));
                 if margin > best.0 {
                     best = (margin, cells, u);
                 }
@@ -91,7 +97,8 @@ fn g_vjp_matches_central_differences() {
             // Central differences of <g_out, G(u)> in f32 on the runtime, and in f64 on the
             // reference with the same F.
             let f64_f: Vec<f64> = {
-                let cells_n: Vec<Vec<f64>> = cells.iter().map(|c| reference::norm_cell(&w, c)).collect();
+                let cells_n: Vec<Vec<f64>> =
+                    cells.iter().map(|c| reference::norm_cell(&w, c)).collect();
                 reference::features(&w, &cells_n)
             };
             let eps64 = 1e-6_f64;
@@ -99,8 +106,16 @@ fn g_vjp_matches_central_differences() {
             let mut fd64 = vec![0.0f64; model.n_in()];
             let mut tape = GTape::new(&model);
             let base = pattern(&ws.tape);
-            let dot32 = |t: &GTape| -> f64 { (0..model.n_out()).map(|i| f64::from(t.out[i]) * f64::from(g_out[i])).sum() };
-            let u64n: Vec<f64> = u_n.iter().take(model.n_in()).map(|&x| f64::from(x)).collect();
+            let dot32 = |t: &GTape| -> f64 {
+                (0..model.n_out())
+                    .map(|i| f64::from(t.out[i]) * f64::from(g_out[i]))
+                    .sum()
+            };
+            let u64n: Vec<f64> = u_n
+                .iter()
+                .take(model.n_in())
+                .map(|&x| f64::from(x))
+                .collect();
             let mut kinked = Vec::new();
             for i in 0..model.n_in() {
                 // G is piecewise linear in u: central differences are exact up to rounding
@@ -129,12 +144,27 @@ fn g_vjp_matches_central_differences() {
                 let zp = reference::g(&w, &f64_f, &a);
                 a[i] -= 2.0 * eps64;
                 let zm = reference::g(&w, &f64_f, &a);
-                fd64[i] = (0..model.n_out()).map(|o| (zp[o] - zm[o]) * f64::from(g_out[o])).sum::<f64>() / (2.0 * eps64);
+                fd64[i] = (0..model.n_out())
+                    .map(|o| (zp[o] - zm[o]) * f64::from(g_out[o]))
+                    .sum::<f64>()
+                    / (2.0 * eps64);
             }
-            assert!(kinked.len() <= model.n_in() / 2, "{} components cross a ReLU kink", kinked.len());
-            let an: Vec<f64> = g_u.iter().take(model.n_in()).map(|&x| f64::from(x)).collect();
+            assert!(
+                kinked.len() <= model.n_in() / 2,
+                "{} components cross a ReLU kink",
+                kinked.len()
+            );
+            let an: Vec<f64> = g_u
+                .iter()
+                .take(model.n_in())
+                .map(|&x| f64::from(x))
+                .collect();
             let smooth = |v: &[f64]| -> Vec<f64> {
-                v.iter().enumerate().filter(|(i, _)| !kinked.contains(i)).map(|(_, &x)| x).collect()
+                v.iter()
+                    .enumerate()
+                    .filter(|(i, _)| !kinked.contains(i))
+                    .map(|(_, &x)| x)
+                    .collect()
             };
             let e32 = rel_err(&smooth(&an), &smooth(&fd32));
             let e64 = rel_err(&an, &fd64);
