@@ -3,7 +3,6 @@
 
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
-use std::sync::atomic::{AtomicUsize, Ordering};
 
 use drivers::encoder::{EncoderStatus, SwingUnwrapper};
 use drivers::engine::{Eec1, RollingCounter, Tsc1, Tsc1Monitor};
@@ -19,14 +18,16 @@ use drivers::{BusConfig, BusMap, CanFrame, Inclinometer, Joint, Tx};
 
 struct Counting;
 
-static ALLOCS: AtomicUsize = AtomicUsize::new(0);
+// Per-thread, so tests running in parallel on other threads cannot disturb the count.
 thread_local! {
     static ON: Cell<bool> = const { Cell::new(false) };
+    static ALLOCS: Cell<usize> = const { Cell::new(0) };
 }
 
 fn note() {
-    if ON.with(Cell::get) {
-        ALLOCS.fetch_add(1, Ordering::Relaxed);
+    // try_with: the allocator can be called while thread-locals are being torn down.
+    if ON.try_with(Cell::get).unwrap_or(false) {
+        let _ = ALLOCS.try_with(|n| n.set(n.get() + 1));
     }
 }
 
@@ -57,11 +58,11 @@ unsafe impl GlobalAlloc for Counting {
 static GLOBAL: Counting = Counting;
 
 fn counted<R>(f: impl FnOnce() -> R) -> (R, usize) {
-    let before = ALLOCS.load(Ordering::Relaxed);
+    let before = ALLOCS.with(Cell::get);
     ON.with(|c| c.set(true));
     let r = f();
     ON.with(|c| c.set(false));
-    (r, ALLOCS.load(Ordering::Relaxed) - before)
+    (r, ALLOCS.with(Cell::get) - before)
 }
 
 #[test]
