@@ -36,6 +36,7 @@ use chacha20poly1305::aead::AeadInOut;
 use chacha20poly1305::{ChaCha20Poly1305, KeyInit, Nonce, Tag};
 use hmac::{Hmac, Mac};
 use sha2::Sha256;
+use zeroize::Zeroize;
 
 use crate::error::{KeyError, LinkError};
 pub use message::{
@@ -57,9 +58,16 @@ pub const MAX_PACKET_LEN: usize = HEADER_LEN + MAX_BODY_LEN + MAX_TAG_LEN;
 
 type HmacSha256 = Hmac<Sha256>;
 
-/// A pre-shared 32-byte key. `Debug` does not print it.
+/// A pre-shared 32-byte key. `Debug` does not print it; it is wiped from memory on drop
+/// (as are the cipher and MAC states derived from it, through the RustCrypto `zeroize` features).
 #[derive(Clone, PartialEq, Eq)]
 pub struct LinkKey([u8; 32]);
+
+impl Drop for LinkKey {
+    fn drop(&mut self) {
+        self.0.zeroize();
+    }
+}
 
 impl core::fmt::Debug for LinkKey {
     fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
@@ -93,7 +101,9 @@ impl LinkKey {
         if k == [0; 32] {
             return Err(KeyError::AllZero);
         }
-        Ok(Self(k))
+        let key = Self(k);
+        k.zeroize();
+        Ok(key)
     }
 
     fn subkey(&self, dir: Direction) -> [u8; 32] {
@@ -165,15 +175,17 @@ enum Auth {
 
 impl Auth {
     fn new(key: &LinkKey, suite: AuthSuite, dir: Direction) -> Self {
-        let sub = key.subkey(dir);
-        match suite {
+        let mut sub = key.subkey(dir);
+        let auth = match suite {
             AuthSuite::ChaCha20Poly1305 => Self::Aead(ChaCha20Poly1305::new(&sub.into())),
             AuthSuite::HmacSha256 => match <HmacSha256 as KeyInit>::new_from_slice(&sub) {
                 Ok(m) => Self::Hmac(m),
                 // 32 bytes is always a valid HMAC key.
                 Err(_) => Self::Aead(ChaCha20Poly1305::new(&sub.into())),
             },
-        }
+        };
+        sub.zeroize();
+        auth
     }
 }
 
