@@ -1,7 +1,8 @@
 //! Supervisory-link packets. Three modes chosen by the first byte:
 //! 0: raw bytes into both receivers (must be rejected without panic);
 //! 1: bytes as an (already authenticated) body: decode, and re-encoding reproduces the bytes;
-//! 2: a genuine packet XORed with fuzz bytes: accepted only if unchanged, then as a replay refused.
+//! 2: a genuine packet of any message kind (body from fuzz bytes) XORed with fuzz bytes:
+//!    accepted only if unchanged, bit-exact, and refused as a replay the second time.
 #![no_main]
 
 use drivers::link::{
@@ -40,27 +41,53 @@ fuzz_target!(|data: &[u8]| {
             }
         }
         _ => {
-            let suite = if rest.first().is_some_and(|b| b & 1 == 1) {
+            // [suite][body_len][kind][body (body_len bytes)][xor mask...]
+            let Some((&suite_b, rest)) = rest.split_first() else {
+                return;
+            };
+            let Some((&body_len, rest)) = rest.split_first() else {
+                return;
+            };
+            let suite = if suite_b & 1 == 1 {
                 AuthSuite::HmacSha256
             } else {
                 AuthSuite::ChaCha20Poly1305
             };
+            let (msg, mask) = match rest.split_first() {
+                Some((&kind, tail)) if tail.len() >= usize::from(body_len) => {
+                    let (body, mask) = tail.split_at(usize::from(body_len));
+                    (
+                        link::message::read_body(kind, body)
+                            .unwrap_or(LinkMessage::Mode(link::ModeRequest::Run)),
+                        mask,
+                    )
+                }
+                _ => (LinkMessage::Mode(link::ModeRequest::Run), rest),
+            };
             let mut tx = LinkSender::new(&key, suite, Direction::StationToGateway, 9);
             let mut rx = LinkReceiver::new(&key, suite, Direction::StationToGateway, LIMITS);
-            let msg = LinkMessage::Mode(link::ModeRequest::Run);
             let mut pkt = [0u8; link::MAX_PACKET_LEN];
             let n = tx.seal(&msg, T0, &mut pkt).unwrap();
             let mut changed = false;
-            for (i, b) in rest.iter().skip(1).enumerate() {
+            for (i, b) in mask.iter().enumerate() {
                 if i < n && *b != 0 {
                     pkt[i] ^= b;
                     changed = true;
                 }
             }
+            let genuine = pkt;
             match rx.open(&mut pkt[..n], T0) {
                 Ok(r) => {
                     assert!(!changed, "a modified packet was accepted");
-                    assert_eq!(r.msg, msg);
+                    // Bit-exact: telemetry may carry NaN, which PartialEq would not match.
+                    let mut a = [0u8; link::MAX_BODY_LEN];
+                    let mut b = [0u8; link::MAX_BODY_LEN];
+                    let la = link::message::write_body(&r.msg, &mut a).unwrap();
+                    let lb = link::message::write_body(&msg, &mut b).unwrap();
+                    assert_eq!(&a[..la], &b[..lb]);
+                    // The same packet again is a replay.
+                    let mut again = genuine;
+                    assert!(rx.open(&mut again[..n], T0).is_err());
                 }
                 Err(e) => assert!(changed, "genuine packet refused: {e:?}"),
             }
