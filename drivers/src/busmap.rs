@@ -292,6 +292,10 @@ mod tests {
     use crate::j1939::Param;
     use crate::valve::ValveState;
 
+    fn cfg_fail_safe() -> crate::valve::FailSafeMode {
+        BusConfig::default().valves.fail_safe
+    }
+
     fn map() -> BusMap {
         BusMap::new(BusConfig::default()).unwrap()
     }
@@ -499,6 +503,21 @@ mod tests {
     }
 
     proptest::proptest! {
+        #[test]
+        fn encoders_never_panic_on_any_float(a in proptest::num::f64::ANY, b in proptest::num::f64::ANY, c in proptest::num::u8::ANY) {
+            // Includes NaN, ±inf, subnormals and huge values; debug builds check overflow.
+            let m = map();
+            for j in Joint::ALL {
+                let f = m.encode_u(j, a);
+                proptest::prop_assert!(m.classify(&f).is_ok());
+                let _ = m.encode_estimated_flow(j, &EstimatedFlow::from_u(b, cfg_fail_safe()));
+            }
+            let _ = m.encode_swing(a, b, EncoderStatus::Ok);
+            let _ = m.encode_slope(Inclinometer::Arm, &SlopeReading::new(a, b, a));
+            let _ = m.encode_speed_request(a, c);
+            let _ = m.encode_eec1(&Eec1::speed(b));
+        }
+
         #[test]
         fn classify_never_panics(id in 0u32..=0x1FFF_FFFF, ext in proptest::bool::ANY, data in proptest::collection::vec(proptest::num::u8::ANY, 0..=8)) {
             let m = map();

@@ -167,8 +167,10 @@ impl SwingEncoderConfig {
     ) -> EncoderFrame {
         let m = self.position_modulus_counts as i128;
         let counts = self.sign() * angle_rad / TAU * f64::from(self.counts_per_rev);
-        // `as i128` saturates and maps NaN to 0; rem_euclid keeps it in [0, m).
-        let pos = ((counts.round() as i128) + i128::from(self.zero_offset_counts)).rem_euclid(m);
+        // The clamp keeps the sum below i128's range (an infinite angle would overflow it);
+        // `as i128` maps NaN to 0; rem_euclid keeps the result in [0, m).
+        let counts = counts.round().clamp(-1e30, 1e30) as i128;
+        let pos = (counts + i128::from(self.zero_offset_counts)).rem_euclid(m);
         let rpm = self.sign() * speed_rad_s * 60.0 / TAU;
         let speed = (rpm / self.speed_rpm_per_bit).round();
         EncoderFrame {
@@ -355,6 +357,9 @@ mod tests {
         assert_eq!(nan.position_counts, 1234);
         // Reversed direction: +inf rad/s is -inf counts/s, saturated.
         assert_eq!(nan.speed_raw, i16::MIN);
+        // Infinite angles neither overflow nor panic.
+        let _ = c.frame_for(f64::INFINITY, 0.0, EncoderStatus::Ok);
+        let _ = c.frame_for(f64::NEG_INFINITY, f64::NAN, EncoderStatus::Ok);
     }
 
     proptest::proptest! {
