@@ -29,7 +29,7 @@
 
 use crate::align::{AlignedBuf, pad16};
 use crate::config::{BatchSelection, OnlineConfig};
-use crate::kernels::{self, Isa, Lhs};
+use crate::kernels::{self, ActiveSet, Isa, Lhs};
 use crate::rng::SplitMix64;
 
 /// A weight beyond this magnitude means SGD diverged.
@@ -67,13 +67,9 @@ pub struct TrainStatus {
 #[derive(Clone, Debug)]
 pub struct HTape {
     z1: AlignedBuf,
-    a1: AlignedBuf,
-    idx1: Vec<u32>,
-    nnz1: usize,
+    a1: ActiveSet,
     z2: AlignedBuf,
-    a2: AlignedBuf,
-    idx2: Vec<u32>,
-    nnz2: usize,
+    a2: ActiveSet,
     ga: AlignedBuf,
     gb: AlignedBuf,
     bval: AlignedBuf,
@@ -109,6 +105,9 @@ pub struct OnlineModel {
     b2: AlignedBuf,
     w3: AlignedBuf,
     b3: AlignedBuf,
+    w1u_t: AlignedBuf,
+    w2_t: AlignedBuf,
+    w3_t: AlignedBuf,
     cap: usize,
     ring_x: AlignedBuf,
     ring_t: AlignedBuf,
@@ -117,7 +116,9 @@ pub struct OnlineModel {
     slots: Vec<usize>,
     xs: AlignedBuf,
     xt: AlignedBuf,
+    ts: AlignedBuf,
     tt: AlignedBuf,
+    mask: AlignedBuf,
     gram: AlignedBuf,
     z1t: AlignedBuf,
     a1t: AlignedBuf,
@@ -133,36 +134,10 @@ pub struct OnlineModel {
     rowsum: AlignedBuf,
 }
 
-/// `dst[r * ld_dst + c] = src[c * ld_src + r]` for `r < rows`, `c < cols`.
-fn transpose(src: &[f32], ld_src: usize, rows: usize, cols: usize, dst: &mut [f32], ld_dst: usize) {
-    for c in 0..cols {
-        let s = &src[c * ld_src..c * ld_src + rows];
-        for (r, &v) in s.iter().enumerate() {
-            dst[r * ld_dst + c] = v;
-        }
-    }
-}
-
 /// Each row `i < rows` of `z` (stride `ld`, `n` columns) set to `b[i]`.
 fn broadcast_rows(z: &mut [f32], b: &[f32], rows: usize, ld: usize) {
     for (row, &bi) in z.chunks_exact_mut(ld).zip(b).take(rows) {
         row.fill(bi);
-    }
-}
-
-/// `z *= (pre > 0)` element-wise (NaN passes through).
-fn relu_mask(z: &mut [f32], pre: &[f32]) {
-    for (d, &p) in z.iter_mut().zip(pre) {
-        if p <= 0.0 {
-            *d = 0.0;
-        }
-    }
-}
-
-/// `out[i] = sum_b d[i * ld + b]` for `b < cols`.
-fn row_sums(d: &[f32], ld: usize, cols: usize, out: &mut [f32]) {
-    for (o, row) in out.iter_mut().zip(d.chunks_exact(ld)) {
-        *o = row[..cols].iter().sum();
     }
 }
 
@@ -207,6 +182,9 @@ impl OnlineModel {
             b2: z(hidp),
             w3: z(op * hidp),
             b3: z(op),
+            w1u_t: z(up * hidp),
+            w2_t: z(hidp * hidp),
+            w3_t: z(hidp * op),
             cap,
             ring_x: z(cap * inp),
             ring_t: z(cap * op),
@@ -215,7 +193,16 @@ impl OnlineModel {
             slots: vec![0; cfg.batch],
             xs: z(bp * inp),
             xt: z(inp * bp),
+            ts: z(bp * op),
             tt: z(op * bp),
+            mask: {
+                // 1 on the real (output, sample) entries of an op x bp matrix, 0 on padding.
+                let mut m = z(op * bp);
+                for o in 0..n_out {
+                    m[o * bp..o * bp + cfg.batch].fill(1.0);
+                }
+                m
+            },
             gram: z(bp * bp),
             z1t: z(hidp * bp),
             a1t: z(hidp * bp),
@@ -320,6 +307,7 @@ impl OnlineModel {
         self.b3.fill(0.0);
         self.head = 0;
         self.count = 0;
+        self.refresh_transposed();
     }
 
     /// Scratch for [`Self::forward`] / [`Self::vjp`].
@@ -328,13 +316,9 @@ impl OnlineModel {
         let z = AlignedBuf::zeros;
         HTape {
             z1: z(self.hidp),
-            a1: z(self.hidp),
-            idx1: vec![0; self.hidp],
-            nnz1: 0,
+            a1: ActiveSet::new(self.hidp),
             z2: z(self.hidp),
-            a2: z(self.hidp),
-            idx2: vec![0; self.hidp],
-            nnz2: 0,
+            a2: ActiveSet::new(self.hidp),
             ga: z(self.hidp),
             gb: z(self.hidp),
             bval: z(self.hidp),
@@ -373,25 +357,41 @@ impl OnlineModel {
     /// Forward pass from the history term and the normalised future inputs (`up`); the output
     /// is left in `tape.out`.
     pub fn forward(&self, ch: &[f32], u_norm: &[f32], tape: &mut HTape) {
-        let (isa, hid, hidp) = (self.isa, self.hid, self.hidp);
+        let (isa, hidp, op) = (self.isa, self.hidp, self.op);
         tape.z1.copy_from_slice(&ch[..hidp]);
-        kernels::dot_rows(isa, hid, self.up, &self.w1, self.inp, u_norm, &mut tape.z1);
-        tape.a1.copy_from_slice(&tape.z1);
-        kernels::relu(isa, &mut tape.a1);
-        tape.nnz1 = kernels::relu_compact(isa, &tape.z1, &mut tape.idx1, &mut tape.bval);
-        tape.z2.copy_from_slice(&self.b2);
-        kernels::dot_rows(isa, hid, hidp, &self.w2, hidp, &tape.a1, &mut tape.z2);
-        tape.a2.copy_from_slice(&tape.z2);
-        kernels::relu(isa, &mut tape.a2);
-        tape.nnz2 = kernels::relu_compact(isa, &tape.z2, &mut tape.idx2, &mut tape.bval);
-        tape.out.copy_from_slice(&self.b3);
-        kernels::dot_rows(
+        let u = Lhs::rows(u_norm, self.up);
+        kernels::gemm(
             isa,
-            self.n_out,
+            1,
             hidp,
-            &self.w3,
+            self.n_u,
+            1.0,
+            u,
+            &self.w1u_t,
             hidp,
+            &mut tape.z1,
+            hidp,
+        );
+        kernels::relu_compact(isa, &tape.z1, &mut tape.a1);
+        tape.z2.copy_from_slice(&self.b2);
+        kernels::spmv(
+            isa,
+            &tape.a1,
+            tape.a1.values(),
+            &self.w2_t,
+            hidp,
+            hidp,
+            &mut tape.z2,
+        );
+        kernels::relu_compact(isa, &tape.z2, &mut tape.a2);
+        tape.out.copy_from_slice(&self.b3);
+        kernels::spmv(
+            isa,
             &tape.a2,
+            tape.a2.values(),
+            &self.w3_t,
+            op,
+            op,
             &mut tape.out,
         );
     }
@@ -400,45 +400,30 @@ impl OnlineModel {
     pub fn vjp(&self, tape: &mut HTape, g_out: &[f32], g_u: &mut [f32]) {
         let (isa, hidp, op, up) = (self.isa, self.hidp, self.op, self.up);
         tape.ga.fill(0.0);
-        kernels::gemm(
-            isa,
-            1,
-            hidp,
-            op,
-            1.0,
-            Lhs::rows(g_out, op),
-            &self.w3,
-            hidp,
-            &mut tape.ga,
-            hidp,
-        );
-        let n2 = tape.nnz2;
-        for (v, &i) in tape.bval.iter_mut().zip(&tape.idx2[..n2]) {
-            *v = tape.ga[i as usize];
-        }
+        let g = Lhs::rows(g_out, op);
+        kernels::gemm(isa, 1, hidp, op, 1.0, g, &self.w3, hidp, &mut tape.ga, hidp);
+        tape.a2.gather(&tape.ga, &mut tape.bval);
         tape.gb.fill(0.0);
         kernels::spmv(
             isa,
-            &tape.idx2[..n2],
-            &tape.bval[..n2],
+            &tape.a2,
+            &tape.bval,
             &self.w2,
             hidp,
             hidp,
             &mut tape.gb,
         );
-        let n1 = tape.nnz1;
-        for (v, &i) in tape.bval.iter_mut().zip(&tape.idx1[..n1]) {
-            *v = tape.gb[i as usize];
-        }
-        kernels::spmv(
-            isa,
-            &tape.idx1[..n1],
-            &tape.bval[..n1],
-            &self.w1,
-            self.inp,
-            up,
-            g_u,
-        );
+        tape.a1.gather(&tape.gb, &mut tape.bval);
+        kernels::spmv(isa, &tape.a1, &tape.bval, &self.w1, self.inp, up, g_u);
+    }
+
+    /// Refreshes the `in x out` copies of the weights the forward pass streams through (the
+    /// future-input block of W1, W2, W3). Called after every change of the weights.
+    fn refresh_transposed(&mut self) {
+        let (isa, inp, hidp, op, up) = (self.isa, self.inp, self.hidp, self.op, self.up);
+        kernels::transpose(isa, &self.w1, inp, hidp, up, &mut self.w1u_t, hidp);
+        kernels::transpose(isa, &self.w2, hidp, hidp, hidp, &mut self.w2_t, hidp);
+        kernels::transpose(isa, &self.w3, hidp, op, hidp, &mut self.w3_t, op);
     }
 
     /// Ring slots of the next batch.
@@ -458,11 +443,11 @@ impl OnlineModel {
         let (inp, op, bp) = (self.inp, self.op, self.bp);
         for (b, &s) in self.slots.iter().enumerate() {
             self.xs[b * inp..(b + 1) * inp].copy_from_slice(&self.ring_x[s * inp..(s + 1) * inp]);
-            for o in 0..op {
-                self.tt[o * bp + b] = self.ring_t[s * op + o];
-            }
+            self.ts[b * op..(b + 1) * op].copy_from_slice(&self.ring_t[s * op..(s + 1) * op]);
         }
-        transpose(&self.xs, inp, inp, self.batch, &mut self.xt, bp);
+        // Rows past `batch` stay zero: padding samples.
+        kernels::transpose(self.isa, &self.xs, inp, bp, inp, &mut self.xt, bp);
+        kernels::transpose(self.isa, &self.ts, op, bp, op, &mut self.tt, bp);
     }
 
     /// One forward and backward pass of the batch from `z1t`; applies the updates of layers 2
@@ -499,22 +484,11 @@ impl OnlineModel {
             &mut self.z3t,
             bp,
         );
-        // dL/dZ3 = (2/B)(Z3 - T) on the real samples, zero on the padding columns.
+        // dL/dZ3 = (2/B)(Z3 - T) on the real samples, zero on the padding.
         let scale = 2.0 / nb as f32;
-        let mut loss = 0.0f32;
-        for o in 0..self.n_out {
-            let (z, t, d) = (
-                &self.z3t[o * bp..],
-                &self.tt[o * bp..],
-                &mut self.d3t[o * bp..o * bp + bp],
-            );
-            for b in 0..nb {
-                let e = z[b] - t[b];
-                loss += e * e;
-                d[b] = scale * e;
-            }
-        }
-        loss /= nb as f32;
+        let loss =
+            kernels::masked_error(isa, &self.z3t, &self.tt, &self.mask, scale, &mut self.d3t)
+                / nb as f32;
         // Backward through the current W3 and W2, before they change.
         self.d2t.fill(0.0);
         kernels::gemm(
@@ -529,7 +503,7 @@ impl OnlineModel {
             &mut self.d2t,
             bp,
         );
-        relu_mask(&mut self.d2t, &self.z2t);
+        kernels::relu_mask(isa, &mut self.d2t, &self.z2t);
         self.d1t.fill(0.0);
         kernels::gemm(
             isa,
@@ -543,10 +517,10 @@ impl OnlineModel {
             &mut self.d1t,
             bp,
         );
-        relu_mask(&mut self.d1t, &self.z1t);
+        kernels::relu_mask(isa, &mut self.d1t, &self.z1t);
         // Updates of layers 3 and 2: W -= eta_w D A^T, b -= eta_b D 1.
-        transpose(&self.a2t, bp, bp, hidp, &mut self.a2s, hidp);
-        transpose(&self.a1t, bp, bp, hidp, &mut self.a1s, hidp);
+        kernels::transpose(isa, &self.a2t, bp, hidp, bp, &mut self.a2s, hidp);
+        kernels::transpose(isa, &self.a1t, bp, hidp, bp, &mut self.a1s, hidp);
         kernels::gemm(
             isa,
             op,
@@ -571,15 +545,15 @@ impl OnlineModel {
             &mut self.w2,
             hidp,
         );
-        row_sums(&self.d3t, bp, nb, &mut self.rowsum[..op]);
+        kernels::row_sums(isa, &self.d3t, bp, bp, &mut self.rowsum[..op]);
         for (b, &g) in self.b3.iter_mut().zip(self.rowsum.iter()) {
             *b -= self.lr_b * g;
         }
-        row_sums(&self.d2t, bp, nb, &mut self.rowsum[..hidp]);
+        kernels::row_sums(isa, &self.d2t, bp, bp, &mut self.rowsum[..hidp]);
         for (b, &g) in self.b2.iter_mut().zip(self.rowsum.iter()) {
             *b -= self.lr_b * g;
         }
-        row_sums(&self.d1t, bp, nb, &mut self.rowsum[..hidp]);
+        kernels::row_sums(isa, &self.d1t, bp, bp, &mut self.rowsum[..hidp]);
         for (b, &g) in self.b1.iter_mut().zip(self.rowsum.iter()) {
             *b -= self.lr_b * g;
         }
@@ -708,6 +682,7 @@ impl OnlineModel {
             }
         }
         status.loops = self.loops;
+        self.refresh_transposed();
         if !self.weights_healthy() {
             self.reset();
             status.outcome = TrainOutcome::Diverged;
@@ -734,18 +709,6 @@ impl OnlineModel {
     #[must_use]
     pub fn parameters(&self) -> [&[f32]; 6] {
         [&self.w1, &self.b1, &self.w2, &self.b2, &self.w3, &self.b3]
-    }
-
-    /// Mutable access to the parameters (same order), for tests and for loading a snapshot.
-    pub fn parameters_mut(&mut self) -> [&mut [f32]; 6] {
-        [
-            &mut self.w1,
-            &mut self.b1,
-            &mut self.w2,
-            &mut self.b2,
-            &mut self.w3,
-            &mut self.b3,
-        ]
     }
 
     /// `(inp, hidp, op)`: row strides of the parameters.

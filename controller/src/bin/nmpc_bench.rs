@@ -3,7 +3,7 @@
 //!
 //! ```text
 //! cargo run --release -p controller --bin nmpc-bench -- --json [--ticks 1000] [--warmup 200]
-//!     [--simd auto|avx512|avx2|portable] [--study warm-start]
+//!     [--simd auto|avx512|avx2|portable] [--study warm-start] [--only h,j,N]
 //! ```
 //!
 //! Default output: one JSON line per configuration with the keys of the issue (`h, j, N,
@@ -33,6 +33,7 @@ struct Args {
     warmup: usize,
     simd: SimdChoice,
     study: Option<String>,
+    only: Option<(usize, usize, usize)>,
 }
 
 fn parse_args() -> Result<Args> {
@@ -42,6 +43,7 @@ fn parse_args() -> Result<Args> {
         warmup: 200,
         simd: SimdChoice::Auto,
         study: None,
+        only: None,
     };
     let mut it = std::env::args().skip(1);
     while let Some(arg) = it.next() {
@@ -59,6 +61,18 @@ fn parse_args() -> Result<Args> {
                 }
             }
             "--study" => a.study = Some(it.next().context("--study needs a value")?),
+            "--only" => {
+                let v: Vec<usize> = it
+                    .next()
+                    .context("--only needs h,j,N")?
+                    .split(',')
+                    .map(str::parse)
+                    .collect::<Result<_, _>>()?;
+                let [h, j, n] = v[..] else {
+                    bail!("--only needs h,j,N")
+                };
+                a.only = Some((h, j, n));
+            }
             other => bail!("unknown argument {other}"),
         }
     }
@@ -310,6 +324,9 @@ fn warm_start_study(h: usize, j: usize, n: usize, args: &Args) -> Result<String>
 fn main() -> Result<()> {
     let args = parse_args()?;
     for &(h, j, n) in &CONFIGS {
+        if args.only.is_some_and(|o| o != (h, j, n)) {
+            continue;
+        }
         let line = match args.study.as_deref() {
             None => bench(h, j, n, &args)?,
             Some("warm-start") => warm_start_study(h, j, n, &args)?,

@@ -53,6 +53,49 @@ unsafe fn tile<S: Simd, const MR: usize, const NR: usize>(
     }
 }
 
+/// One row block of `MR` rows: full `NR`-wide tiles, then the remaining column vectors in
+/// tiles of 4, 2 and 1 (a 1-wide tail would be one FMA chain, latency-bound).
+///
+/// # Safety
+/// As [`gemm`], for rows `0..MR` of the block.
+#[inline(always)]
+unsafe fn row_block<S: Simd, const MR: usize, const NR: usize>(
+    nv: usize,
+    k: usize,
+    av: S::V,
+    l: *const f32,
+    lrs: usize,
+    lcs: usize,
+    r: *const f32,
+    ldr: usize,
+    c: *mut f32,
+    ldc: usize,
+) {
+    // SAFETY: every tile addresses a sub-rectangle of the caller's extents.
+    unsafe {
+        let mut q = 0;
+        while q + NR <= nv {
+            let col = q * S::LANES;
+            tile::<S, MR, NR>(k, av, l, lrs, lcs, r.add(col), ldr, c.add(col), ldc);
+            q += NR;
+        }
+        if NR > 4 && q + 4 <= nv {
+            let col = q * S::LANES;
+            tile::<S, MR, 4>(k, av, l, lrs, lcs, r.add(col), ldr, c.add(col), ldc);
+            q += 4;
+        }
+        if NR > 2 && q + 2 <= nv {
+            let col = q * S::LANES;
+            tile::<S, MR, 2>(k, av, l, lrs, lcs, r.add(col), ldr, c.add(col), ldc);
+            q += 2;
+        }
+        if q < nv {
+            let col = q * S::LANES;
+            tile::<S, MR, 1>(k, av, l, lrs, lcs, r.add(col), ldr, c.add(col), ldc);
+        }
+    }
+}
+
 /// `C[m x n] += alpha * L[m x k] * R[k x n]` with `L(i, kk) = l[i * lrs + kk * lcs]`,
 /// row-major `R` (stride `ldr`) and `C` (stride `ldc`), tiled `MR x NR` registers.
 ///
@@ -72,41 +115,39 @@ pub(crate) unsafe fn gemm<S: Simd, const MR: usize, const NR: usize>(
     c: *mut f32,
     ldc: usize,
 ) {
-    // SAFETY: every tile below addresses a sub-rectangle of the caller's extents.
+    // SAFETY: every row block addresses a sub-rectangle of the caller's extents.
     unsafe {
         let nv = n / S::LANES;
         let av = S::splat(alpha);
         let mut i = 0;
         while i + MR <= m {
-            let lrow = l.add(i * lrs);
-            let crow = c.add(i * ldc);
-            let mut q = 0;
-            while q + NR <= nv {
-                let col = q * S::LANES;
-                tile::<S, MR, NR>(k, av, lrow, lrs, lcs, r.add(col), ldr, crow.add(col), ldc);
-                q += NR;
-            }
-            while q < nv {
-                let col = q * S::LANES;
-                tile::<S, MR, 1>(k, av, lrow, lrs, lcs, r.add(col), ldr, crow.add(col), ldc);
-                q += 1;
-            }
+            row_block::<S, MR, NR>(
+                nv,
+                k,
+                av,
+                l.add(i * lrs),
+                lrs,
+                lcs,
+                r,
+                ldr,
+                c.add(i * ldc),
+                ldc,
+            );
             i += MR;
         }
         while i < m {
-            let lrow = l.add(i * lrs);
-            let crow = c.add(i * ldc);
-            let mut q = 0;
-            while q + NR <= nv {
-                let col = q * S::LANES;
-                tile::<S, 1, NR>(k, av, lrow, lrs, lcs, r.add(col), ldr, crow.add(col), ldc);
-                q += NR;
-            }
-            while q < nv {
-                let col = q * S::LANES;
-                tile::<S, 1, 1>(k, av, lrow, lrs, lcs, r.add(col), ldr, crow.add(col), ldc);
-                q += 1;
-            }
+            row_block::<S, 1, NR>(
+                nv,
+                k,
+                av,
+                l.add(i * lrs),
+                lrs,
+                lcs,
+                r,
+                ldr,
+                c.add(i * ldc),
+                ldc,
+            );
             i += 1;
         }
     }
@@ -267,12 +308,23 @@ pub(crate) fn lstm_cell(gates: &[f32], c: &mut [f32], h: &mut [f32]) {
 /// is never silently dropped) entries of `z`. Returns their number.
 #[inline(always)]
 pub(crate) fn relu_compact(z: &[f32], idx: &mut [u32], val: &mut [f32]) -> usize {
+    relu_compact_from(z, 0, idx, val)
+}
+
+/// [`relu_compact`] of a tail of a layer whose first unit has index `first`.
+#[inline(always)]
+pub(crate) fn relu_compact_from(
+    z: &[f32],
+    first: usize,
+    idx: &mut [u32],
+    val: &mut [f32],
+) -> usize {
     let idx = &mut idx[..z.len()];
     let val = &mut val[..z.len()];
     let mut n = 0;
     for (i, &v) in z.iter().enumerate() {
         // Branch-free: always write, advance only on an active unit. n <= i < len.
-        idx[n.min(i)] = i as u32;
+        idx[n.min(i)] = (first + i) as u32;
         val[n.min(i)] = v;
         n += usize::from(v > 0.0 || v.is_nan());
     }
@@ -285,6 +337,84 @@ pub(crate) fn relu(z: &mut [f32]) {
     for v in z.iter_mut() {
         if *v <= 0.0 {
             *v = 0.0;
+        }
+    }
+}
+
+/// `d = pre > 0 ? d : 0` element-wise (NaN in `pre` keeps `d`): the ReLU derivative.
+#[inline(always)]
+pub(crate) fn relu_mask(d: &mut [f32], pre: &[f32]) {
+    let pre = &pre[..d.len()];
+    for (x, &p) in d.iter_mut().zip(pre) {
+        *x = if p <= 0.0 { 0.0 } else { *x };
+    }
+}
+
+/// `out[i] = sum_{c < cols} a[i * ld + c]` for `i < out.len()`.
+///
+/// # Safety
+/// `cols` is a multiple of `S::LANES`; rows `i < out.len()` of `a` hold `cols` floats.
+#[inline(always)]
+pub(crate) unsafe fn row_sums<S: Simd>(a: *const f32, ld: usize, cols: usize, out: &mut [f32]) {
+    // SAFETY: the caller's contract above.
+    unsafe {
+        for (i, o) in out.iter_mut().enumerate() {
+            let mut acc = S::zero();
+            let mut c = 0;
+            while c < cols {
+                acc = S::add(acc, S::load(a.add(i * ld + c)));
+                c += S::LANES;
+            }
+            *o = S::hsum(acc);
+        }
+    }
+}
+
+/// `e = (z - t) * mask; d = scale * e`, returns `sum e^2`, over `n` floats.
+///
+/// # Safety
+/// `n` is a multiple of `S::LANES`; all four pointers address `n` floats.
+#[inline(always)]
+pub(crate) unsafe fn masked_error<S: Simd>(
+    n: usize,
+    z: *const f32,
+    t: *const f32,
+    mask: *const f32,
+    scale: f32,
+    d: *mut f32,
+) -> f32 {
+    // SAFETY: the caller's contract above.
+    unsafe {
+        let sv = S::splat(scale);
+        let mut acc = S::zero();
+        let mut i = 0;
+        while i < n {
+            let e = S::mul(
+                S::sub(S::load(z.add(i)), S::load(t.add(i))),
+                S::load(mask.add(i)),
+            );
+            acc = S::fma(e, e, acc);
+            S::store(d.add(i), S::mul(sv, e));
+            i += S::LANES;
+        }
+        S::hsum(acc)
+    }
+}
+
+/// `dst[c * ld_dst + r] = src[r * ld_src + c]` for `r < rows`, `c < cols`.
+#[inline(always)]
+pub(crate) fn transpose(
+    src: &[f32],
+    ld_src: usize,
+    rows: usize,
+    cols: usize,
+    dst: &mut [f32],
+    ld_dst: usize,
+) {
+    for r in 0..rows {
+        let s = &src[r * ld_src..r * ld_src + cols];
+        for (c, &v) in s.iter().enumerate() {
+            dst[c * ld_dst + r] = v;
         }
     }
 }

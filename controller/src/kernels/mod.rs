@@ -170,14 +170,86 @@ macro_rules! isa_entries {
 
             $(#[$attr])*
             pub(super) unsafe fn relu_compact(z: &[f32], idx: &mut [u32], val: &mut [f32]) -> usize {
-                g::relu_compact(z, idx, val)
+                isa_entries!(@compact $name, z, idx, val)
             }
 
             $(#[$attr])*
             pub(super) unsafe fn relu(z: &mut [f32]) {
                 g::relu(z)
             }
+
+            $(#[$attr])*
+            pub(super) unsafe fn relu_mask(d: &mut [f32], pre: &[f32]) {
+                g::relu_mask(d, pre)
+            }
+
+            $(#[$attr])*
+            pub(super) unsafe fn row_sums(a: *const f32, ld: usize, cols: usize, out: &mut [f32]) {
+                // SAFETY: forwarded contract of `generic::row_sums`.
+                unsafe { g::row_sums::<S>(a, ld, cols, out) }
+            }
+
+            $(#[$attr])*
+            pub(super) unsafe fn masked_error(
+                n: usize, z: *const f32, t: *const f32, mask: *const f32, scale: f32, d: *mut f32,
+            ) -> f32 {
+                // SAFETY: forwarded contract of `generic::masked_error`.
+                unsafe { g::masked_error::<S>(n, z, t, mask, scale, d) }
+            }
+
+            $(#[$attr])*
+            pub(super) unsafe fn transpose(
+                src: &[f32], ld_src: usize, rows: usize, cols: usize, dst: &mut [f32], ld_dst: usize,
+            ) {
+                isa_entries!(@transpose $name, src, ld_src, rows, cols, dst, ld_dst)
+            }
         }
+    };
+    (@transpose avx512, $src:ident, $ld_src:ident, $rows:ident, $cols:ident, $dst:ident, $ld_dst:ident) => {{
+        // 16 x 16 register blocks; the caller checked that both extents are multiples of 16.
+        for r0 in (0..$rows).step_by(16) {
+            for c0 in (0..$cols).step_by(16) {
+                // SAFETY: block (r0, c0) lies inside both matrices (extents checked by the
+                // safe wrapper), and `avx512f` is enabled on this function.
+                unsafe {
+                    super::simd::transpose16(
+                        $src.as_ptr().add(r0 * $ld_src + c0), $ld_src,
+                        $dst.as_mut_ptr().add(c0 * $ld_dst + r0), $ld_dst,
+                    )
+                }
+            }
+        }
+    }};
+    (@compact avx512, $z:ident, $idx:ident, $val:ident) => {{
+        use core::arch::x86_64::*;
+        let len = $z.len();
+        let mut n = 0usize;
+        let mut i = 0usize;
+        // SAFETY: `avx512f` is enabled on this function; each compress store writes
+        // popcount(mask) <= 16 entries at offset n <= i, inside idx/val (len >= z.len(),
+        // checked by the safe wrapper); loads read z[i..i + 16] with i + 16 <= len.
+        unsafe {
+            let mut lane = _mm512_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15);
+            let step = _mm512_set1_epi32(16);
+            let zero = _mm512_setzero_ps();
+            while i + 16 <= len {
+                let v = _mm512_loadu_ps($z.as_ptr().add(i));
+                // Not (v <= 0), unordered: true for v > 0 and for NaN.
+                let m = _mm512_cmp_ps_mask::<_CMP_NLE_UQ>(v, zero);
+                _mm512_mask_compressstoreu_ps($val.as_mut_ptr().add(n), m, v);
+                _mm512_mask_compressstoreu_epi32($idx.as_mut_ptr().add(n).cast::<i32>(), m, lane);
+                n += m.count_ones() as usize;
+                lane = _mm512_add_epi32(lane, step);
+                i += 16;
+            }
+        }
+        n + g::relu_compact_from(&$z[i..], i, &mut $idx[n..], &mut $val[n..])
+    }};
+    (@compact $other:ident, $z:ident, $idx:ident, $val:ident) => {
+        g::relu_compact($z, $idx, $val)
+    };
+    (@transpose $other:ident, $src:ident, $ld_src:ident, $rows:ident, $cols:ident, $dst:ident, $ld_dst:ident) => {
+        g::transpose($src, $ld_src, $rows, $cols, $dst, $ld_dst)
     };
 }
 
@@ -245,39 +317,101 @@ pub fn gemm(
     dispatch!(isa, gemm(m, n, k, alpha, lp, l.rs, l.cs, rp, ldr, cp, ldc));
 }
 
-/// `y[0..n] += sum_{t < nnz} val[t] * R[idx[t] * ldr .. + n]`.
+/// The active (positive, or NaN) units of a ReLU layer: their indices, increasing and each
+/// below [`ActiveSet::bound`], and their activations. Only [`relu_compact`] writes one, which
+/// is what lets [`spmv`] check a single bound instead of every index.
+#[derive(Clone, Debug)]
+pub struct ActiveSet {
+    idx: Vec<u32>,
+    val: crate::align::AlignedBuf,
+    nnz: usize,
+    bound: usize,
+}
+
+impl ActiveSet {
+    /// Room for a layer of up to `capacity` units.
+    #[must_use]
+    pub fn new(capacity: usize) -> Self {
+        Self {
+            idx: vec![0; capacity],
+            val: crate::align::AlignedBuf::zeros(capacity),
+            nnz: 0,
+            bound: 0,
+        }
+    }
+
+    /// Number of active units.
+    #[must_use]
+    pub const fn len(&self) -> usize {
+        self.nnz
+    }
+
+    /// No active unit.
+    #[must_use]
+    pub const fn is_empty(&self) -> bool {
+        self.nnz == 0
+    }
+
+    /// Width of the layer the set was taken from (every index is below it).
+    #[must_use]
+    pub const fn bound(&self) -> usize {
+        self.bound
+    }
+
+    /// Indices of the active units.
+    #[must_use]
+    pub fn indices(&self) -> &[u32] {
+        &self.idx[..self.nnz]
+    }
+
+    /// Activations of the active units.
+    #[must_use]
+    pub fn values(&self) -> &[f32] {
+        &self.val[..self.nnz]
+    }
+
+    /// `dst[t] = src[idx[t]]` for the active units (e.g. a gradient restricted to them).
+    ///
+    /// # Panics
+    /// If `src` is shorter than [`Self::bound`] or `dst` shorter than [`Self::len`].
+    pub fn gather(&self, src: &[f32], dst: &mut [f32]) {
+        let src = &src[..self.bound];
+        for (d, &i) in dst[..self.nnz].iter_mut().zip(&self.idx[..self.nnz]) {
+            *d = src[i as usize];
+        }
+    }
+}
+
+/// `y[0..n] += sum_t val[t] * R[idx[t] * ldr .. + n]` over the units `idx` of `set`.
 ///
 /// # Panics
-/// If `n` is not a multiple of 16, `y` is shorter than `n`, or a row is out of `r`.
-pub fn spmv(isa: Isa, idx: &[u32], val: &[f32], r: &[f32], ldr: usize, n: usize, y: &mut [f32]) {
+/// If `n` is not a multiple of 16, `y` or `val` is too short, or the set's bound exceeds the
+/// rows of `r`.
+pub fn spmv(
+    isa: Isa,
+    set: &ActiveSet,
+    val: &[f32],
+    r: &[f32],
+    ldr: usize,
+    n: usize,
+    y: &mut [f32],
+) {
     assert!(
         n.is_multiple_of(16),
         "spmv: n = {n} is not a multiple of 16"
     );
-    assert!(
-        y.len() >= n && val.len() >= idx.len(),
-        "spmv: y or val too short"
-    );
-    if n == 0 {
+    let nnz = set.nnz;
+    assert!(y.len() >= n && val.len() >= nnz, "spmv: y or val too short");
+    if n == 0 || nnz == 0 {
         return;
     }
-    let rows_ok = idx
-        .iter()
-        .fold(true, |ok, &i| ok & (i as usize * ldr + n <= r.len()));
-    assert!(rows_ok, "spmv: row index out of R");
-    let nnz = idx.len();
-    dispatch!(
-        isa,
-        spmv(
-            nnz,
-            idx.as_ptr(),
-            val.as_ptr(),
-            r.as_ptr(),
-            ldr,
-            n,
-            y.as_mut_ptr()
-        )
+    // Every index is below `bound` (the ActiveSet invariant), so one check covers all rows.
+    assert!(
+        (set.bound - 1) * ldr + n <= r.len(),
+        "spmv: rows of the active set exceed R"
     );
+    let (ip, vp, rp, yp) = (set.idx.as_ptr(), val.as_ptr(), r.as_ptr(), y.as_mut_ptr());
+    dispatch!(isa, spmv(nnz, ip, vp, rp, ldr, n, yp));
 }
 
 /// `y[o] += sum_{c < k} a[o * lda + c] * x[c]` for `o < m`.
@@ -314,22 +448,111 @@ pub fn lstm_cell(isa: Isa, gates: &[f32], c: &mut [f32], h: &mut [f32]) {
     dispatch!(isa, lstm_cell(gates, c, h));
 }
 
-/// Compacts the active units of `max(z, 0)` into `idx`/`val`; returns how many there are.
-/// NaN counts as active so it propagates instead of vanishing.
+/// Fills `set` with the active units of `max(z, 0)`. NaN counts as active so it propagates
+/// instead of vanishing.
 ///
 /// # Panics
-/// If `idx` or `val` is shorter than `z`.
-pub fn relu_compact(isa: Isa, z: &[f32], idx: &mut [u32], val: &mut [f32]) -> usize {
+/// If `z` is longer than the set's capacity.
+pub fn relu_compact(isa: Isa, z: &[f32], set: &mut ActiveSet) {
     assert!(
-        idx.len() >= z.len() && val.len() >= z.len(),
+        set.idx.len() >= z.len() && set.val.len() >= z.len(),
         "relu_compact: extents"
     );
-    dispatch!(isa, relu_compact(z, idx, val))
+    set.nnz = dispatch!(isa, relu_compact(z, &mut set.idx, &mut set.val));
+    set.bound = z.len();
 }
 
 /// In-place `max(z, 0)`, keeping NaN.
 pub fn relu(isa: Isa, z: &mut [f32]) {
     dispatch!(isa, relu(z));
+}
+
+/// `d = pre > 0 ? d : 0` element-wise (the ReLU derivative; NaN in `pre` keeps `d`).
+///
+/// # Panics
+/// If `pre` is shorter than `d`.
+pub fn relu_mask(isa: Isa, d: &mut [f32], pre: &[f32]) {
+    assert!(pre.len() >= d.len(), "relu_mask: extents");
+    dispatch!(isa, relu_mask(d, pre));
+}
+
+/// `out[i] = sum_{c < cols} a[i * ld + c]`.
+///
+/// # Panics
+/// If `cols` is not a multiple of 16 or `a` is too short.
+pub fn row_sums(isa: Isa, a: &[f32], ld: usize, cols: usize, out: &mut [f32]) {
+    assert!(
+        cols.is_multiple_of(16),
+        "row_sums: cols = {cols} is not a multiple of 16"
+    );
+    if out.is_empty() || cols == 0 {
+        out.fill(0.0);
+        return;
+    }
+    assert!(a.len() >= (out.len() - 1) * ld + cols, "row_sums: extents");
+    dispatch!(isa, row_sums(a.as_ptr(), ld, cols, out));
+}
+
+/// `e = (z - t) * mask; d = scale * e` over `z.len()` floats; returns `sum e^2`.
+///
+/// # Panics
+/// If the length is not a multiple of 16 or the slices differ in length.
+pub fn masked_error(
+    isa: Isa,
+    z: &[f32],
+    t: &[f32],
+    mask: &[f32],
+    scale: f32,
+    d: &mut [f32],
+) -> f32 {
+    let n = z.len();
+    assert!(
+        n.is_multiple_of(16),
+        "masked_error: n = {n} is not a multiple of 16"
+    );
+    assert!(
+        t.len() == n && mask.len() == n && d.len() == n,
+        "masked_error: extents"
+    );
+    dispatch!(
+        isa,
+        masked_error(
+            n,
+            z.as_ptr(),
+            t.as_ptr(),
+            mask.as_ptr(),
+            scale,
+            d.as_mut_ptr()
+        )
+    )
+}
+
+/// `dst[c * ld_dst + r] = src[r * ld_src + c]` for `r < rows`, `c < cols`.
+///
+/// # Panics
+/// If `rows` or `cols` is not a multiple of 16, or a matrix is too short.
+pub fn transpose(
+    isa: Isa,
+    src: &[f32],
+    ld_src: usize,
+    rows: usize,
+    cols: usize,
+    dst: &mut [f32],
+    ld_dst: usize,
+) {
+    assert!(
+        rows.is_multiple_of(16) && cols.is_multiple_of(16),
+        "transpose: {rows} x {cols}"
+    );
+    if rows == 0 || cols == 0 {
+        return;
+    }
+    assert!(ld_src >= cols && ld_dst >= rows, "transpose: strides");
+    assert!(
+        src.len() >= (rows - 1) * ld_src + cols && dst.len() >= (cols - 1) * ld_dst + rows,
+        "transpose: extents"
+    );
+    dispatch!(isa, transpose(src, ld_src, rows, cols, dst, ld_dst));
 }
 
 /// The reference scalar functions the SIMD activations are built from (for tests).

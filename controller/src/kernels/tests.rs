@@ -85,13 +85,18 @@ fn spmv_matches_dense_product_over_active_units() {
             })
             .collect();
         for isa in Isa::available() {
-            let mut idx = vec![0u32; rows];
-            let mut val = vec![0.0f32; rows];
-            let nnz = relu_compact(isa, &z, &mut idx, &mut val);
-            assert_eq!(nnz, z.iter().filter(|&&v| v > 0.0).count());
-            assert!(val[..nnz].iter().all(|&v| v > 0.0));
+            let mut set = ActiveSet::new(rows);
+            relu_compact(isa, &z, &mut set);
+            let want_idx: Vec<u32> = (0..rows as u32).filter(|&i| z[i as usize] > 0.0).collect();
+            assert_eq!(set.indices(), want_idx.as_slice(), "{isa:?}");
+            assert!(
+                set.values()
+                    .iter()
+                    .zip(set.indices())
+                    .all(|(&v, &i)| v == z[i as usize])
+            );
             let mut y = y0.clone();
-            spmv(isa, &idx[..nnz], &val[..nnz], &r, ldr, n, &mut y);
+            spmv(isa, &set, set.values(), &r, ldr, n, &mut y);
             for (j, (&got, &w)) in y.iter().zip(&want).enumerate() {
                 assert!(
                     close(got, w, 1e-5),
@@ -105,13 +110,21 @@ fn spmv_matches_dense_product_over_active_units() {
 #[test]
 fn relu_compact_keeps_nan() {
     for isa in Isa::available() {
-        let z = [1.0, -1.0, f32::NAN, 0.0, 2.0];
-        let mut idx = [0u32; 5];
-        let mut val = [0.0f32; 5];
-        let n = relu_compact(isa, &z, &mut idx, &mut val);
-        assert_eq!(n, 3);
-        assert_eq!(&idx[..3], &[0, 2, 4]);
-        assert!(val[1].is_nan());
+        // 21 units: one full AVX-512 block and a scalar tail.
+        let mut z = [-1.0f32; 21];
+        z[0] = 1.0;
+        z[2] = f32::NAN;
+        z[4] = 2.0;
+        z[17] = 3.0;
+        z[20] = f32::NAN;
+        let mut set = ActiveSet::new(21);
+        relu_compact(isa, &z, &mut set);
+        assert_eq!(set.indices(), &[0, 2, 4, 17, 20]);
+        assert!(set.values()[1].is_nan() && set.values()[4].is_nan());
+        assert_eq!(set.bound(), 21);
+        let mut g = [0.0f32; 5];
+        set.gather(&[10.0f32; 21].map(|v| v + 1.0), &mut g);
+        assert_eq!(g, [11.0; 5]);
         let mut z2 = z;
         relu(isa, &mut z2);
         assert_eq!(z2[1], 0.0);
@@ -198,4 +211,48 @@ fn detect_returns_an_available_variant() {
     let d = Isa::detect();
     assert_eq!(Isa::new(d.kind()), Some(d));
     assert!(Isa::available().any(|i| i.kind() == IsaKind::Portable));
+}
+
+#[test]
+fn elementwise_kernels_and_transpose() {
+    let mut rng = SplitMix64::new(8);
+    for isa in Isa::available() {
+        // transpose, with strides larger than the extents
+        let (rows, cols, ls, ld) = (48usize, 32usize, 40usize, 64usize);
+        let src = rand_vec(&mut rng, rows * ls);
+        let mut dst = vec![f32::NAN; cols * ld];
+        transpose(isa, &src, ls, rows, cols, &mut dst, ld);
+        for r in 0..rows {
+            for c in 0..cols {
+                assert_eq!(dst[c * ld + r], src[r * ls + c], "{isa:?} ({r}, {c})");
+            }
+        }
+        // row sums
+        let a = rand_vec(&mut rng, 5 * 48);
+        let mut out = [0.0f32; 5];
+        row_sums(isa, &a, 48, 32, &mut out);
+        for i in 0..5 {
+            let w: f64 = a[i * 48..i * 48 + 32].iter().map(|&x| f64::from(x)).sum();
+            assert!(close(out[i], w, 1e-5), "{isa:?} row {i}");
+        }
+        // masked error
+        let z = rand_vec(&mut rng, 32);
+        let t = rand_vec(&mut rng, 32);
+        let mask: Vec<f32> = (0..32)
+            .map(|i| if i % 16 < 10 { 1.0 } else { 0.0 })
+            .collect();
+        let mut d = vec![0.0f32; 32];
+        let loss = masked_error(isa, &z, &t, &mask, 0.5, &mut d);
+        let mut want = 0.0f64;
+        for i in 0..32 {
+            let e = f64::from(z[i] - t[i]) * f64::from(mask[i]);
+            want += e * e;
+            assert!(close(d[i], 0.5 * e, 1e-6));
+        }
+        assert!(close(loss, want, 1e-5), "{isa:?} loss {loss} vs {want}");
+        // relu mask keeps NaN pre-activations and zeroes inactive units
+        let mut g = [1.0f32, 2.0, 3.0, 4.0];
+        relu_mask(isa, &mut g, &[1.0, -1.0, f32::NAN, 0.0]);
+        assert_eq!(g, [1.0, 0.0, 3.0, 0.0]);
+    }
 }

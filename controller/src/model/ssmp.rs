@@ -18,7 +18,7 @@
 use super::weights::SsmpWeights;
 use super::{CELL_DIM, CELL_PAD, INPUT_DIM, JOINTS};
 use crate::align::{AlignedBuf, pad16};
-use crate::kernels::{self, Isa, Lhs};
+use crate::kernels::{self, ActiveSet, Isa, Lhs};
 
 /// The packed offline model. Immutable after construction; all scratch lives in
 /// [`SsmpWorkspace`] / [`GTape`].
@@ -60,13 +60,9 @@ pub struct Ssmp {
 #[derive(Clone, Debug)]
 pub struct GTape {
     z1: AlignedBuf,
-    idx1: Vec<u32>,
-    val1: AlignedBuf,
-    nnz1: usize,
+    a1: ActiveSet,
     z2: AlignedBuf,
-    idx2: Vec<u32>,
-    val2: AlignedBuf,
-    nnz2: usize,
+    a2: ActiveSet,
     ga: AlignedBuf,
     gb: AlignedBuf,
     bval: AlignedBuf,
@@ -81,13 +77,9 @@ impl GTape {
         let jp = model.jp;
         Self {
             z1: AlignedBuf::zeros(jp),
-            idx1: vec![0; jp],
-            val1: AlignedBuf::zeros(jp),
-            nnz1: 0,
+            a1: ActiveSet::new(jp),
             z2: AlignedBuf::zeros(jp),
-            idx2: vec![0; jp],
-            val2: AlignedBuf::zeros(jp),
-            nnz2: 0,
+            a2: ActiveSet::new(jp),
             ga: AlignedBuf::zeros(jp),
             gb: AlignedBuf::zeros(jp),
             bval: AlignedBuf::zeros(jp),
@@ -390,37 +382,36 @@ impl Ssmp {
     pub fn g_forward(&self, cg: &[f32], u_norm: &[f32], tape: &mut GTape) {
         let (jp, op, isa) = (self.jp, self.op, self.isa);
         tape.z1.copy_from_slice(&cg[..jp]);
+        let u = Lhs::rows(u_norm, self.up);
         kernels::gemm(
             isa,
             1,
             jp,
             self.n_in(),
             1.0,
-            Lhs::rows(u_norm, self.up),
+            u,
             &self.g1u_t,
             jp,
             &mut tape.z1,
             jp,
         );
-        tape.nnz1 = kernels::relu_compact(isa, &tape.z1, &mut tape.idx1, &mut tape.val1);
+        kernels::relu_compact(isa, &tape.z1, &mut tape.a1);
         tape.z2.copy_from_slice(&self.g2b);
-        let n1 = tape.nnz1;
         kernels::spmv(
             isa,
-            &tape.idx1[..n1],
-            &tape.val1[..n1],
+            &tape.a1,
+            tape.a1.values(),
             &self.g2_t,
             jp,
             jp,
             &mut tape.z2,
         );
-        tape.nnz2 = kernels::relu_compact(isa, &tape.z2, &mut tape.idx2, &mut tape.val2);
+        kernels::relu_compact(isa, &tape.z2, &mut tape.a2);
         tape.out.copy_from_slice(&self.g3b);
-        let n2 = tape.nnz2;
         kernels::spmv(
             isa,
-            &tape.idx2[..n2],
-            &tape.val2[..n2],
+            &tape.a2,
+            tape.a2.values(),
             &self.g3_t,
             op,
             op,
@@ -431,7 +422,7 @@ impl Ssmp {
     /// Number of active units in the two hidden layers at the taped point (for profiling).
     #[must_use]
     pub fn active_units(tape: &GTape) -> (usize, usize) {
-        (tape.nnz1, tape.nnz2)
+        (tape.a1.len(), tape.a2.len())
     }
 
     /// Vector-Jacobian product of G at the taped point: `g_u = (dG/du_norm)^T g_out`, with
@@ -453,34 +444,12 @@ impl Ssmp {
             jp,
         );
         // ReLU of layer 2: only active units pass gradient, through their rows of W2.
-        let n2 = tape.nnz2;
-        for (v, &i) in tape.bval.iter_mut().zip(&tape.idx2[..n2]) {
-            *v = tape.ga[i as usize];
-        }
+        tape.a2.gather(&tape.ga, &mut tape.bval);
         tape.gb.fill(0.0);
-        kernels::spmv(
-            isa,
-            &tape.idx2[..n2],
-            &tape.bval[..n2],
-            &self.g2,
-            jp,
-            jp,
-            &mut tape.gb,
-        );
-        let n1 = tape.nnz1;
-        for (v, &i) in tape.bval.iter_mut().zip(&tape.idx1[..n1]) {
-            *v = tape.gb[i as usize];
-        }
+        kernels::spmv(isa, &tape.a2, &tape.bval, &self.g2, jp, jp, &mut tape.gb);
+        tape.a1.gather(&tape.gb, &mut tape.bval);
         g_u[..up].fill(0.0);
-        kernels::spmv(
-            isa,
-            &tape.idx1[..n1],
-            &tape.bval[..n1],
-            &self.g1u,
-            up,
-            up,
-            g_u,
-        );
+        kernels::spmv(isa, &tape.a1, &tape.bval, &self.g1u, up, up, g_u);
     }
 
     /// Denormalises a normalised output into the physical N-step change (`3N`, rad).

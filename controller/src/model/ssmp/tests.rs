@@ -54,7 +54,7 @@ fn predict_matches_f64_reference_on_every_isa() {
 
 /// The ReLU activation pattern of a taped forward pass.
 fn pattern(t: &GTape) -> (Vec<u32>, Vec<u32>) {
-    (t.idx1[..t.nnz1].to_vec(), t.idx2[..t.nnz2].to_vec())
+    (t.a1.indices().to_vec(), t.a2.indices().to_vec())
 }
 
 #[test]
