@@ -53,8 +53,57 @@ unsafe fn tile<S: Simd, const MR: usize, const NR: usize>(
     }
 }
 
+/// A `1 x W` tile with the `k` loop split over `U` interleaved accumulator sets, so a narrow
+/// matrix-vector product still has `U * W` independent FMA chains.
+///
+/// # Safety
+/// As [`tile`] with `MR = 1`, `NR = W`.
+#[inline(always)]
+unsafe fn tile_ksplit<S: Simd, const W: usize, const U: usize>(
+    k: usize,
+    alpha: S::V,
+    l: *const f32,
+    lcs: usize,
+    r: *const f32,
+    ldr: usize,
+    c: *mut f32,
+) {
+    // SAFETY: extents are the caller's contract.
+    unsafe {
+        let mut acc = [[S::zero(); W]; U];
+        let mut kk = 0;
+        while kk + U <= k {
+            for u in 0..U {
+                let lv = S::splat(*l.add((kk + u) * lcs));
+                let rp = r.add((kk + u) * ldr);
+                for q in 0..W {
+                    acc[u][q] = S::fma(lv, S::load(rp.add(q * S::LANES)), acc[u][q]);
+                }
+            }
+            kk += U;
+        }
+        while kk < k {
+            let lv = S::splat(*l.add(kk * lcs));
+            let rp = r.add(kk * ldr);
+            for q in 0..W {
+                acc[0][q] = S::fma(lv, S::load(rp.add(q * S::LANES)), acc[0][q]);
+            }
+            kk += 1;
+        }
+        for q in 0..W {
+            let mut s = acc[0][q];
+            for a in acc.iter().skip(1) {
+                s = S::add(s, a[q]);
+            }
+            let p = c.add(q * S::LANES);
+            S::store(p, S::fma(alpha, s, S::load(p)));
+        }
+    }
+}
+
 /// One row block of `MR` rows: full `NR`-wide tiles, then the remaining column vectors in
-/// tiles of 4, 2 and 1 (a 1-wide tail would be one FMA chain, latency-bound).
+/// tiles of 4, 2 and 1 (a 1-wide tail would be one FMA chain, latency-bound; with a single
+/// row the narrow tails split `k` instead).
 ///
 /// # Safety
 /// As [`gemm`], for rows `0..MR` of the block.
@@ -81,17 +130,29 @@ unsafe fn row_block<S: Simd, const MR: usize, const NR: usize>(
         }
         if NR > 4 && q + 4 <= nv {
             let col = q * S::LANES;
-            tile::<S, MR, 4>(k, av, l, lrs, lcs, r.add(col), ldr, c.add(col), ldc);
+            if MR == 1 {
+                tile_ksplit::<S, 4, 2>(k, av, l, lcs, r.add(col), ldr, c.add(col));
+            } else {
+                tile::<S, MR, 4>(k, av, l, lrs, lcs, r.add(col), ldr, c.add(col), ldc);
+            }
             q += 4;
         }
         if NR > 2 && q + 2 <= nv {
             let col = q * S::LANES;
-            tile::<S, MR, 2>(k, av, l, lrs, lcs, r.add(col), ldr, c.add(col), ldc);
+            if MR == 1 {
+                tile_ksplit::<S, 2, 4>(k, av, l, lcs, r.add(col), ldr, c.add(col));
+            } else {
+                tile::<S, MR, 2>(k, av, l, lrs, lcs, r.add(col), ldr, c.add(col), ldc);
+            }
             q += 2;
         }
         if q < nv {
             let col = q * S::LANES;
-            tile::<S, MR, 1>(k, av, l, lrs, lcs, r.add(col), ldr, c.add(col), ldc);
+            if MR == 1 {
+                tile_ksplit::<S, 1, 8>(k, av, l, lcs, r.add(col), ldr, c.add(col));
+            } else {
+                tile::<S, MR, 1>(k, av, l, lrs, lcs, r.add(col), ldr, c.add(col), ldc);
+            }
         }
     }
 }
@@ -153,8 +214,57 @@ pub(crate) unsafe fn gemm<S: Simd, const MR: usize, const NR: usize>(
     }
 }
 
+/// `W` column vectors of [`spmv`] with the `t` loop split over `U` accumulator sets.
+///
+/// # Safety
+/// As [`spmv`], for columns `col .. col + W * LANES`.
+#[inline(always)]
+unsafe fn spmv_block<S: Simd, const W: usize, const U: usize>(
+    nnz: usize,
+    idx: *const u32,
+    val: *const f32,
+    r: *const f32,
+    ldr: usize,
+    y: *mut f32,
+) {
+    // SAFETY: the caller's contract.
+    unsafe {
+        let mut acc = [[S::zero(); W]; U];
+        for v in 0..W {
+            acc[0][v] = S::load(y.add(v * S::LANES));
+        }
+        let mut t = 0;
+        while t + U <= nnz {
+            for u in 0..U {
+                let lv = S::splat(*val.add(t + u));
+                let rp = r.add(*idx.add(t + u) as usize * ldr);
+                for v in 0..W {
+                    acc[u][v] = S::fma(lv, S::load(rp.add(v * S::LANES)), acc[u][v]);
+                }
+            }
+            t += U;
+        }
+        while t < nnz {
+            let lv = S::splat(*val.add(t));
+            let rp = r.add(*idx.add(t) as usize * ldr);
+            for v in 0..W {
+                acc[0][v] = S::fma(lv, S::load(rp.add(v * S::LANES)), acc[0][v]);
+            }
+            t += 1;
+        }
+        for v in 0..W {
+            let mut s = acc[0][v];
+            for a in acc.iter().skip(1) {
+                s = S::add(s, a[v]);
+            }
+            S::store(y.add(v * S::LANES), s);
+        }
+    }
+}
+
 /// `y[0..n] += sum_t val[t] * R[idx[t], 0..n]`: a vector-matrix product over the non-zero
-/// entries of a ReLU activation only.
+/// entries of a ReLU activation only. Column blocks of `NR` vectors, then narrower blocks
+/// whose `t` loop is split so there are always about eight independent FMA chains.
 ///
 /// # Safety
 /// `n` is a multiple of `S::LANES`; `idx`, `val` hold `nnz` entries; every row `idx[t]` of `R`
@@ -169,38 +279,28 @@ pub(crate) unsafe fn spmv<S: Simd, const NR: usize>(
     n: usize,
     y: *mut f32,
 ) {
-    // SAFETY: the caller's contract above.
+    // SAFETY: every block addresses columns inside `0..n`.
     unsafe {
         let nv = n / S::LANES;
         let mut q = 0;
-        while q < nv {
-            let w = if q + NR <= nv { NR } else { 1 };
+        while q + NR <= nv {
             let col = q * S::LANES;
-            if w == NR {
-                let mut acc = [S::zero(); NR];
-                for v in 0..NR {
-                    acc[v] = S::load(y.add(col + v * S::LANES));
-                }
-                for t in 0..nnz {
-                    let lv = S::splat(*val.add(t));
-                    let rp = r.add(*idx.add(t) as usize * ldr + col);
-                    for v in 0..NR {
-                        acc[v] = S::fma(lv, S::load(rp.add(v * S::LANES)), acc[v]);
-                    }
-                }
-                for v in 0..NR {
-                    S::store(y.add(col + v * S::LANES), acc[v]);
-                }
-            } else {
-                let mut acc = S::load(y.add(col));
-                for t in 0..nnz {
-                    let lv = S::splat(*val.add(t));
-                    let rp = r.add(*idx.add(t) as usize * ldr + col);
-                    acc = S::fma(lv, S::load(rp), acc);
-                }
-                S::store(y.add(col), acc);
-            }
-            q += w;
+            spmv_block::<S, NR, 1>(nnz, idx, val, r.add(col), ldr, y.add(col));
+            q += NR;
+        }
+        if NR > 4 && q + 4 <= nv {
+            let col = q * S::LANES;
+            spmv_block::<S, 4, 2>(nnz, idx, val, r.add(col), ldr, y.add(col));
+            q += 4;
+        }
+        if NR > 2 && q + 2 <= nv {
+            let col = q * S::LANES;
+            spmv_block::<S, 2, 4>(nnz, idx, val, r.add(col), ldr, y.add(col));
+            q += 2;
+        }
+        if q < nv {
+            let col = q * S::LANES;
+            spmv_block::<S, 1, 8>(nnz, idx, val, r.add(col), ldr, y.add(col));
         }
     }
 }
@@ -287,8 +387,68 @@ pub(crate) fn tanh(x: f32) -> f32 {
     2.0 / (1.0 + exp(-2.0 * x)) - 1.0
 }
 
+/// Vector `exp` (the scalar [`exp`] with fused steps): clamp, Cody-Waite reduction, degree-6
+/// polynomial, `2^n` by exponent arithmetic. NaN in, NaN out.
+#[inline(always)]
+unsafe fn exp_v<S: Simd>(x: S::V) -> S::V {
+    // SAFETY: plain arithmetic on registers; the caller has the ISA's features.
+    unsafe {
+        // max(c, x)/min(c, x) return x when x is NaN.
+        let x = S::min(S::splat(88.0), S::max(S::splat(-87.0), x));
+        let n = S::floor(S::fma(x, S::splat(LOG2E), S::splat(0.5)));
+        let r = S::fma(n, S::splat(-LN2_HI), x);
+        let r = S::fma(n, S::splat(-LN2_LO), r);
+        let mut p = S::splat(1.987_569_1e-4);
+        for c in [1.398_199_9e-3, 8.333_452e-3, 4.166_579_6e-2, 1.666_666_5e-1, 0.5] {
+            p = S::fma(p, r, S::splat(c));
+        }
+        let p = S::fma(p, S::mul(r, r), S::add(r, S::splat(1.0)));
+        S::mul(p, S::pow2n(n))
+    }
+}
+
+#[inline(always)]
+unsafe fn sigmoid_v<S: Simd>(x: S::V) -> S::V {
+    // SAFETY: as `exp_v`.
+    unsafe { S::recip(S::add(S::splat(1.0), exp_v::<S>(S::sub(S::zero(), x)))) }
+}
+
+#[inline(always)]
+unsafe fn tanh_v<S: Simd>(x: S::V) -> S::V {
+    // SAFETY: as `exp_v`.
+    unsafe {
+        let e = exp_v::<S>(S::mul(S::splat(-2.0), x));
+        S::fma(S::splat(2.0), S::recip(S::add(S::splat(1.0), e)), S::splat(-1.0))
+    }
+}
+
 /// One LSTM cell update from pre-activations `gates = [i | f | g | o]` (each `c.len()` long):
-/// `c = sigmoid(f) c + sigmoid(i) tanh(g)`, `h = sigmoid(o) tanh(c)`.
+/// `c = sigmoid(f) c + sigmoid(i) tanh(g)`, `h = sigmoid(o) tanh(c)`, in registers.
+///
+/// # Safety
+/// `c.len()` is a multiple of `S::LANES`; `gates` holds `4 c.len()` and `h` `c.len()` floats.
+#[inline(always)]
+pub(crate) unsafe fn lstm_cell_v<S: Simd>(gates: &[f32], c: &mut [f32], h: &mut [f32]) {
+    let jp = c.len();
+    let g = gates.as_ptr();
+    let (cp, hp) = (c.as_mut_ptr(), h.as_mut_ptr());
+    let mut u = 0;
+    // SAFETY: u + LANES <= jp, and the gate blocks are jp apart inside `gates`.
+    unsafe {
+        while u < jp {
+            let i = sigmoid_v::<S>(S::load(g.add(u)));
+            let f = sigmoid_v::<S>(S::load(g.add(jp + u)));
+            let gg = tanh_v::<S>(S::load(g.add(2 * jp + u)));
+            let o = sigmoid_v::<S>(S::load(g.add(3 * jp + u)));
+            let cn = S::fma(f, S::load(cp.add(u)), S::mul(i, gg));
+            S::store(cp.add(u), cn);
+            S::store(hp.add(u), S::mul(o, tanh_v::<S>(cn)));
+            u += S::LANES;
+        }
+    }
+}
+
+/// One LSTM cell update, scalar (any length).
 #[inline(always)]
 pub(crate) fn lstm_cell(gates: &[f32], c: &mut [f32], h: &mut [f32]) {
     let jp = c.len();

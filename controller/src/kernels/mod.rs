@@ -165,7 +165,12 @@ macro_rules! isa_entries {
 
             $(#[$attr])*
             pub(super) unsafe fn lstm_cell(gates: &[f32], c: &mut [f32], h: &mut [f32]) {
-                g::lstm_cell(gates, c, h)
+                if c.len().is_multiple_of(LANES) {
+                    // SAFETY: lengths checked by the safe wrapper and just above.
+                    unsafe { g::lstm_cell_v::<S>(gates, c, h) }
+                } else {
+                    g::lstm_cell(gates, c, h)
+                }
             }
 
             $(#[$attr])*

@@ -27,7 +27,21 @@ pub(crate) trait Simd: Copy {
     unsafe fn sub(a: Self::V, b: Self::V) -> Self::V;
     /// `a * b`.
     unsafe fn mul(a: Self::V, b: Self::V) -> Self::V;
+    /// `a > b ? a : b`; NaN in either gives `b` (x86 semantics, so `max(c, x)` keeps a NaN `x`).
+    unsafe fn max(a: Self::V, b: Self::V) -> Self::V;
+    /// `a < b ? a : b`; NaN in either gives `b`.
+    unsafe fn min(a: Self::V, b: Self::V) -> Self::V;
+    /// Round towards minus infinity.
+    unsafe fn floor(a: Self::V) -> Self::V;
+    /// `2^n` for integer-valued `n` in `[-126, 127]`.
+    unsafe fn pow2n(n: Self::V) -> Self::V;
+    /// `1 / a` to within a few ulp (hardware estimate plus one Newton step where available).
+    unsafe fn recip(a: Self::V) -> Self::V;
 }
+
+/// `2^n` from the integer sitting in the mantissa of `n + 2^23 + 127`, shifted into the
+/// exponent field (valid for integer `n` in `[-126, 127]`).
+const POW2_MAGIC: f32 = 8_388_735.0;
 
 /// Plain arrays the compiler maps to whatever vector unit the baseline target has.
 #[derive(Clone, Copy)]
@@ -78,6 +92,26 @@ impl Simd for Portable {
     #[inline(always)]
     unsafe fn mul(a: Self::V, b: Self::V) -> Self::V {
         core::array::from_fn(|i| a[i] * b[i])
+    }
+    #[inline(always)]
+    unsafe fn max(a: Self::V, b: Self::V) -> Self::V {
+        core::array::from_fn(|i| if a[i] > b[i] { a[i] } else { b[i] })
+    }
+    #[inline(always)]
+    unsafe fn min(a: Self::V, b: Self::V) -> Self::V {
+        core::array::from_fn(|i| if a[i] < b[i] { a[i] } else { b[i] })
+    }
+    #[inline(always)]
+    unsafe fn floor(a: Self::V) -> Self::V {
+        core::array::from_fn(|i| a[i].floor())
+    }
+    #[inline(always)]
+    unsafe fn pow2n(n: Self::V) -> Self::V {
+        core::array::from_fn(|i| f32::from_bits((n[i] + POW2_MAGIC).to_bits().wrapping_shl(23)))
+    }
+    #[inline(always)]
+    unsafe fn recip(a: Self::V) -> Self::V {
+        core::array::from_fn(|i| 1.0 / a[i])
     }
 }
 
@@ -141,6 +175,39 @@ mod x86 {
             // SAFETY: as above.
             unsafe { _mm512_mul_ps(a, b) }
         }
+        #[inline(always)]
+        unsafe fn max(a: __m512, b: __m512) -> __m512 {
+            // SAFETY: as above.
+            unsafe { _mm512_max_ps(a, b) }
+        }
+        #[inline(always)]
+        unsafe fn min(a: __m512, b: __m512) -> __m512 {
+            // SAFETY: as above.
+            unsafe { _mm512_min_ps(a, b) }
+        }
+        #[inline(always)]
+        unsafe fn floor(a: __m512) -> __m512 {
+            // SAFETY: as above.
+            unsafe { _mm512_roundscale_ps::<{ _MM_FROUND_TO_NEG_INF | _MM_FROUND_NO_EXC }>(a) }
+        }
+        #[inline(always)]
+        unsafe fn pow2n(n: __m512) -> __m512 {
+            // SAFETY: as above.
+            unsafe {
+                let bits = _mm512_castps_si512(_mm512_add_ps(n, _mm512_set1_ps(super::POW2_MAGIC)));
+                _mm512_castsi512_ps(_mm512_slli_epi32::<23>(bits))
+            }
+        }
+        #[inline(always)]
+        unsafe fn recip(a: __m512) -> __m512 {
+            // SAFETY: as above.
+            unsafe {
+                // 14-bit estimate, one Newton step: r (1 + (1 - a r)), about 2^-27 relative.
+                let r = _mm512_rcp14_ps(a);
+                let e = _mm512_fnmadd_ps(a, r, _mm512_set1_ps(1.0));
+                _mm512_fmadd_ps(r, e, r)
+            }
+        }
     }
 
     /// 8 lanes, `ymm` registers. Requires `avx2` and `fma`.
@@ -201,6 +268,40 @@ mod x86 {
         unsafe fn mul(a: __m256, b: __m256) -> __m256 {
             // SAFETY: as above.
             unsafe { _mm256_mul_ps(a, b) }
+        }
+        #[inline(always)]
+        unsafe fn max(a: __m256, b: __m256) -> __m256 {
+            // SAFETY: as above.
+            unsafe { _mm256_max_ps(a, b) }
+        }
+        #[inline(always)]
+        unsafe fn min(a: __m256, b: __m256) -> __m256 {
+            // SAFETY: as above.
+            unsafe { _mm256_min_ps(a, b) }
+        }
+        #[inline(always)]
+        unsafe fn floor(a: __m256) -> __m256 {
+            // SAFETY: as above.
+            unsafe { _mm256_floor_ps(a) }
+        }
+        #[inline(always)]
+        unsafe fn pow2n(n: __m256) -> __m256 {
+            // SAFETY: as above.
+            unsafe {
+                let bits = _mm256_castps_si256(_mm256_add_ps(n, _mm256_set1_ps(super::POW2_MAGIC)));
+                _mm256_castsi256_ps(_mm256_slli_epi32::<23>(bits))
+            }
+        }
+        #[inline(always)]
+        unsafe fn recip(a: __m256) -> __m256 {
+            // SAFETY: as above.
+            unsafe {
+                // 12-bit estimate, two Newton steps (one leaves ~2^-23, at the edge of f32).
+                let one = _mm256_set1_ps(1.0);
+                let mut r = _mm256_rcp_ps(a);
+                r = _mm256_fmadd_ps(r, _mm256_fnmadd_ps(a, r, one), r);
+                _mm256_fmadd_ps(r, _mm256_fnmadd_ps(a, r, one), r)
+            }
         }
     }
 

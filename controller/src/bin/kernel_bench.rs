@@ -1,0 +1,93 @@
+//! Throughput of the kernels on the shapes one NMPC tick uses, one JSON line per shape and
+//! variant: `cargo run --release -p controller --bin kernel-bench`.
+//!
+//! Each line: `kernel`, `shape`, `simd`, `ns` (median of 201 runs of a batch of calls),
+//! `gflops` (dense FLOPs per second). Weights and operands stay in cache between calls, as
+//! they do in the tick.
+
+use std::time::Instant;
+
+use controller::align::AlignedBuf;
+use controller::kernels::{self, ActiveSet, Isa, Lhs};
+use controller::rng::SplitMix64;
+
+fn rand_buf(rng: &mut SplitMix64, n: usize) -> AlignedBuf {
+    let mut b = AlignedBuf::zeros(n);
+    for v in b.iter_mut() {
+        *v = rng.symmetric(1.0);
+    }
+    b
+}
+
+/// Median nanoseconds per call of `f`.
+fn time(mut f: impl FnMut()) -> f64 {
+    let reps = 50;
+    for _ in 0..reps {
+        f();
+    }
+    let mut t: Vec<f64> = (0..201)
+        .map(|_| {
+            let s = Instant::now();
+            for _ in 0..reps {
+                f();
+            }
+            s.elapsed().as_secs_f64() * 1e9 / f64::from(reps)
+        })
+        .collect();
+    t.sort_by(f64::total_cmp);
+    t[100]
+}
+
+fn line(kernel: &str, shape: &str, isa: Isa, ns: f64, flop: f64) {
+    println!(
+        "{{\"kernel\":\"{kernel}\",\"shape\":\"{shape}\",\"simd\":\"{:?}\",\"ns\":{ns:.1},\"gflops\":{:.1}}}",
+        isa.kind(),
+        flop / ns
+    );
+}
+
+fn main() {
+    let mut rng = SplitMix64::new(1);
+    // (m, n, k, L transposed?, what)
+    let shapes = [
+        (1, 512, 128, false, "lstm recurrence h W_hh^T"),
+        (1, 128, 40, false, "G layer 1 on U"),
+        (64, 16, 64, false, "H train W2 A1 (feature-major)"),
+        (64, 16, 64, true, "H train W2^T D2"),
+        (64, 64, 16, false, "H train dW2 = D2 A1^T"),
+        (64, 16, 320, false, "H train W1 X (once per tick)"),
+        (16, 64, 64, false, "sample-major A1 W2^T (alternative)"),
+    ];
+    for isa in Isa::available() {
+        for &(m, n, k, trans, what) in &shapes {
+            let l = rand_buf(&mut rng, m * k);
+            let r = rand_buf(&mut rng, k * n);
+            let mut c = AlignedBuf::zeros(m * n);
+            let lhs = if trans { Lhs::transposed(&l, m) } else { Lhs::rows(&l, k) };
+            let ns = time(|| kernels::gemm(isa, m, n, k, 1e-3, lhs, &r, n, &mut c, n));
+            line("gemm", &format!("{m}x{n}x{k} {what}"), isa, ns, 2.0 * (m * n * k) as f64);
+        }
+        for &(rows, n, what) in &[(128usize, 128usize, "G layer 2"), (64, 64, "H layer 2"), (128, 32, "G layer 3")] {
+            let z = rand_buf(&mut rng, rows);
+            let r = rand_buf(&mut rng, rows * n);
+            let mut set = ActiveSet::new(rows);
+            kernels::relu_compact(isa, &z, &mut set);
+            let mut y = AlignedBuf::zeros(n);
+            let nnz = set.len();
+            let ns = time(|| kernels::spmv(isa, &set, set.values(), &r, n, n, &mut y));
+            line("spmv", &format!("{nnz}/{rows}x{n} {what}"), isa, ns, 2.0 * (nnz * n) as f64);
+            let ns = time(|| kernels::relu_compact(isa, &z, &mut set));
+            line("relu_compact", &format!("{rows}"), isa, ns, rows as f64);
+        }
+        let jp = 128;
+        let gates = rand_buf(&mut rng, 4 * jp);
+        let mut c = rand_buf(&mut rng, jp);
+        let mut h = AlignedBuf::zeros(jp);
+        let ns = time(|| kernels::lstm_cell(isa, &gates, &mut c, &mut h));
+        line("lstm_cell", "128 units", isa, ns, 0.0);
+        let src = rand_buf(&mut rng, 64 * 16);
+        let mut dst = AlignedBuf::zeros(16 * 64);
+        let ns = time(|| kernels::transpose(isa, &src, 16, 64, 16, &mut dst, 64));
+        line("transpose", "64x16", isa, ns, 0.0);
+    }
+}
