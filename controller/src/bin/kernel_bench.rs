@@ -63,11 +63,25 @@ fn main() {
             let l = rand_buf(&mut rng, m * k);
             let r = rand_buf(&mut rng, k * n);
             let mut c = AlignedBuf::zeros(m * n);
-            let lhs = if trans { Lhs::transposed(&l, m) } else { Lhs::rows(&l, k) };
+            let lhs = if trans {
+                Lhs::transposed(&l, m)
+            } else {
+                Lhs::rows(&l, k)
+            };
             let ns = time(|| kernels::gemm(isa, m, n, k, 1e-3, lhs, &r, n, &mut c, n));
-            line("gemm", &format!("{m}x{n}x{k} {what}"), isa, ns, 2.0 * (m * n * k) as f64);
+            line(
+                "gemm",
+                &format!("{m}x{n}x{k} {what}"),
+                isa,
+                ns,
+                2.0 * (m * n * k) as f64,
+            );
         }
-        for &(rows, n, what) in &[(128usize, 128usize, "G layer 2"), (64, 64, "H layer 2"), (128, 32, "G layer 3")] {
+        for &(rows, n, what) in &[
+            (128usize, 128usize, "G layer 2"),
+            (64, 64, "H layer 2"),
+            (128, 32, "G layer 3"),
+        ] {
             let z = rand_buf(&mut rng, rows);
             let r = rand_buf(&mut rng, rows * n);
             let mut set = ActiveSet::new(rows);
@@ -75,7 +89,13 @@ fn main() {
             let mut y = AlignedBuf::zeros(n);
             let nnz = set.len();
             let ns = time(|| kernels::spmv(isa, &set, set.values(), &r, n, n, &mut y));
-            line("spmv", &format!("{nnz}/{rows}x{n} {what}"), isa, ns, 2.0 * (nnz * n) as f64);
+            line(
+                "spmv",
+                &format!("{nnz}/{rows}x{n} {what}"),
+                isa,
+                ns,
+                2.0 * (nnz * n) as f64,
+            );
             let ns = time(|| kernels::relu_compact(isa, &z, &mut set));
             line("relu_compact", &format!("{rows}"), isa, ns, rows as f64);
         }

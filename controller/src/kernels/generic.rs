@@ -399,7 +399,13 @@ unsafe fn exp_v<S: Simd>(x: S::V) -> S::V {
         let r = S::fma(n, S::splat(-LN2_HI), x);
         let r = S::fma(n, S::splat(-LN2_LO), r);
         let mut p = S::splat(1.987_569_1e-4);
-        for c in [1.398_199_9e-3, 8.333_452e-3, 4.166_579_6e-2, 1.666_666_5e-1, 0.5] {
+        for c in [
+            1.398_199_9e-3,
+            8.333_452e-3,
+            4.166_579_6e-2,
+            1.666_666_5e-1,
+            0.5,
+        ] {
             p = S::fma(p, r, S::splat(c));
         }
         let p = S::fma(p, S::mul(r, r), S::add(r, S::splat(1.0)));
@@ -418,7 +424,11 @@ unsafe fn tanh_v<S: Simd>(x: S::V) -> S::V {
     // SAFETY: as `exp_v`.
     unsafe {
         let e = exp_v::<S>(S::mul(S::splat(-2.0), x));
-        S::fma(S::splat(2.0), S::recip(S::add(S::splat(1.0), e)), S::splat(-1.0))
+        S::fma(
+            S::splat(2.0),
+            S::recip(S::add(S::splat(1.0), e)),
+            S::splat(-1.0),
+        )
     }
 }
 

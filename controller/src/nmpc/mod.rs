@@ -169,6 +169,9 @@ pub struct Nmpc {
     initial_gear: Gear,
     hist: History,
     task_start: u64,
+    /// First tick of the current run of consecutive periods.
+    run_start: u64,
+    period_ns: u64,
     last_now: Option<u64>,
     gear: Gear,
     last_switch: Option<u64>,
@@ -315,6 +318,8 @@ impl Nmpc {
             initial_gear: cfg.gears.initial,
             hist,
             task_start: 0,
+            run_start: 0,
+            period_ns: u64::from(cfg.period_ms) * 1_000_000,
             last_now: None,
             gear: cfg.gears.initial,
             last_switch: None,
@@ -355,7 +360,8 @@ impl Nmpc {
         (self.h, self.n)
     }
 
-    /// Ticks needed before the first solve: `h + 1` (the LSTM window and `y_{t-1}`).
+    /// Consecutive ticks needed before the first solve: `h + 1` (the LSTM window and
+    /// `y_{t-1}`). A tick more than 1.5 periods after the previous one starts the count again.
     #[must_use]
     pub const fn warm_up_ticks(&self) -> usize {
         self.h + 1
@@ -422,10 +428,13 @@ impl Nmpc {
     ) -> Result<(), StepError> {
         check_finite("state", &state)?;
         check_finite("applied", &applied)?;
+        self.run_start = self.hist.ticks;
         for _ in 0..=self.h {
             self.record(&state, &applied);
         }
         self.task_start = self.hist.ticks;
+        // The filled ticks stand for the periods just before the next measurement.
+        self.last_now = None;
         Ok(())
     }
 
@@ -490,10 +499,17 @@ impl Nmpc {
                 last_ns: last,
             });
         }
+        // The model was trained on consecutive periods: after a gap (a missed or rejected
+        // tick) the history starts again and the controller waits for h + 1 fresh ticks.
+        if let Some(last) = self.last_now
+            && input.now_ns - last > self.period_ns * 3 / 2
+        {
+            self.run_start = self.hist.ticks;
+        }
         self.last_now = Some(input.now_ns);
         self.now_ns = input.now_ns;
         self.record(&input.state, &input.applied);
-        let have = self.hist.ticks.min(self.hist.cap as u64) as usize;
+        let have = (self.hist.ticks - self.run_start).min(self.hist.cap as u64) as usize;
         if have < self.h + 1 {
             return Err(StepError::HistoryNotReady {
                 have,
@@ -536,7 +552,8 @@ impl Nmpc {
         }
         let s = t - n;
         let ss = self.hist.slot(s);
-        if self.hist.cg_tick[ss] != s {
+        // Prepared in the current run, so s - 1 .. t are consecutive periods.
+        if self.hist.cg_tick[ss] != s || s < self.run_start + self.h as u64 {
             return;
         }
         let (h, jp, up) = (self.h, self.jp, self.up);
@@ -716,7 +733,7 @@ impl Nmpc {
     /// [`StepError::OutOfRange`] when the result cannot be commanded.
     pub fn solve(&mut self) -> Result<&Solution, StepError> {
         if !self.ready {
-            let have = self.hist.ticks.min(self.hist.cap as u64) as usize;
+            let have = (self.hist.ticks - self.run_start).min(self.hist.cap as u64) as usize;
             return Err(StepError::HistoryNotReady {
                 have,
                 need: self.h + 1,

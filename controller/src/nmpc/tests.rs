@@ -135,6 +135,19 @@ fn warm_up_bad_inputs_and_clock() {
         Err(StepError::ClockBackwards { .. })
     ));
     assert!(c.solve().is_err(), "no solve without a prepared tick");
+    // A gap of more than 1.5 periods restarts the history.
+    let mut later = input;
+    later.now_ns += 3 * DT_NS;
+    assert!(matches!(
+        c.step(&later),
+        Err(StepError::HistoryNotReady { have: 1, need: 5 })
+    ));
+    for _ in 0..3 {
+        later.now_ns += DT_NS;
+        assert!(c.step(&later).is_err());
+    }
+    later.now_ns += DT_NS;
+    assert!(c.step(&later).is_ok());
     // prefill makes a fresh controller ready at once.
     let mut c = Nmpc::new(&cfg, &w).unwrap();
     c.prefill([0.0; STATE_DIM], [0.0, 0.0, 0.0, 1150.0])
@@ -250,7 +263,7 @@ fn cost_gradient_matches_central_differences() {
             cell[STATE_DIM..].copy_from_slice(&applied);
             cells.push(cell);
             let input = TickInput {
-                now_ns: 10_000 * DT_NS,
+                now_ns: c.last_now.map_or(0, |t| t + DT_NS),
                 state,
                 applied,
                 reference: Reference {
@@ -540,14 +553,14 @@ fn gear_high_when_far_low_at_rest_and_cooldown_respected() {
         let costs = s.status.gear_costs.map(Option::unwrap);
         assert!(costs[2] < costs[1] && costs[1] < costs[0], "{costs:?}");
         // Back at rest within the cooldown: stays high.
-        for k in 2..50 {
+        for k in 2..51 {
             let s = gear_tick(&mut c, k * DT_NS, q, q);
             assert_eq!(s.command.gear, Gear::High, "tick {k}");
             assert!(s.status.cooldown_active);
             assert_eq!(s.status.gear_costs[0], None);
         }
-        // One second after the change: low again.
-        let s = gear_tick(&mut c, DT_NS + 1_000_000_000, q, q);
+        // 50 periods (one second) after the change: low again.
+        let s = gear_tick(&mut c, 51 * DT_NS, q, q);
         assert_eq!(s.command.gear, Gear::Low, "{search:?}");
         assert!(s.status.gear_changed && !s.status.cooldown_active);
         // start_task resets the gear state.
