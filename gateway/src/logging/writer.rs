@@ -394,8 +394,13 @@ impl Worker {
             }
         }
         // Make the summary section durable too.
-        let _ = self.w.flush();
-        drop(self.w);
+        let mut file = self.w.into_inner();
+        if let Err(e) = file.flush() {
+            if self.summary.error.is_none() {
+                self.summary.error = Some(format!("final flush: {e}"));
+            }
+        }
+        drop(file);
         self.summary.bytes = std::fs::metadata(&self.summary.path).map_or(0, |m| m.len());
         self.summary
     }
