@@ -13,8 +13,9 @@
 //! sample's G forward); `nmpc` = [`Nmpc::solve`] (30 GD iterations, gear costs, command);
 //! `online` = [`Nmpc::learn`] (10 SGD loops, batch 16); `tick` = all three.
 //!
-//! `--study warm-start` instead prints, per configuration, the cost reached by cold and warm
-//! starts after 1..30 iterations on the same closed-loop tick sequence.
+//! `--study warm-start` instead compares cold and warm starts on identical problems: the
+//! random h=20 j=128 N=10 model on a synthetic trajectory, and the synthetic flow model
+//! (`controller::model::synthetic`) in closed loop with the machine it describes.
 
 use std::time::Instant;
 
@@ -241,36 +242,50 @@ fn bench(h: usize, j: usize, n: usize, args: &Args) -> Result<String> {
     ))
 }
 
-/// Cold versus warm start on the same tick sequence: the cost after `k` iterations, averaged
-/// over the measured ticks, for k = 1, 2, 5, 10, 20, 30; and the mean iterations the warm
-/// start needs to reach the cold start's 30-iteration cost.
-fn warm_start_study(h: usize, j: usize, n: usize, args: &Args) -> Result<String> {
+/// Cold versus warm start on identical problems: one controller per (start, iteration
+/// budget), all fed the same measurements and references; the measured machine follows the
+/// commands of the cold 30-iteration controller (`plant`), or a fixed synthetic trajectory
+/// when there is no plant. Reports the mean cost reached after k = 1, 2, 5, 10, 20, 30
+/// iterations and how many iterations the warm start needs to match the cold 30-iteration
+/// cost (the smallest k of that list, over the ticks where one does).
+fn warm_start_study(
+    label: &str,
+    cfg: &ControllerConfig,
+    w: &SsmpWeights,
+    plant: bool,
+    ticks: usize,
+) -> Result<String> {
     let ks = [1u32, 2, 5, 10, 20, 30];
-    let mut cost = [[0.0f64; 6]; 2];
-    let mut reach = 0.0f64;
-    let mut reach_count = 0usize;
-    let (cfg, w) = setup(h, j, n, args.simd)?;
-    // One controller per (start, iteration budget), all fed the same measurements; the
-    // measured machine follows the commands of the cold 30-iteration controller.
-    let make = |warm: bool, iters: u32| -> Result<Nmpc> {
-        let mut c = cfg.clone();
-        c.nmpc.warm_start = warm;
-        c.nmpc.max_iterations = iters;
-        Ok(Nmpc::new(&c, &w)?)
-    };
+    let n = cfg.model.horizon;
     let mut ctrls: Vec<(usize, usize, Nmpc)> = Vec::new();
     for (wi, warm) in [false, true].into_iter().enumerate() {
         for (ki, &k) in ks.iter().enumerate() {
-            ctrls.push((wi, ki, make(warm, k)?));
+            let mut c = cfg.clone();
+            c.nmpc.warm_start = warm;
+            c.nmpc.max_iterations = k;
+            ctrls.push((wi, ki, Nmpc::new(&c, w)?));
         }
     }
-    let r_pos: Vec<f32> = (0..3 * n).map(|i| [0.6, 0.4, -0.3][i % 3]).collect();
-    let r_vel = vec![0.0f32; 3 * n];
+    let targets = [[0.3f32, 0.2, -0.4], [-0.2, 0.5, -0.1], [0.1, -0.1, -0.6]];
+    let step = [0.01f32, 0.01, -0.01];
     let mut rng = SplitMix64::new(7);
-    let ticks = args.ticks.min(300);
-    let mut measured = 0usize;
-    for k in 0..args.warmup.min(100) + ticks {
-        let (state, applied) = measurement(k, &mut rng);
+    let mut q = [0.0f32; 3];
+    let mut qd = [0.0f32; 3];
+    let mut applied = [0.0f32, 0.0, 0.0, cfg.gears.rpm[0]];
+    let (mut cost, mut reach, mut reached, mut measured) =
+        ([[0.0f64; 6]; 2], 0.0f64, 0usize, 0usize);
+    let warmup = 50;
+    for k in 0..warmup + ticks {
+        let target = targets[(k / 75) % targets.len()];
+        let r_pos: Vec<f32> = (0..3 * n).map(|i| target[i % 3]).collect();
+        let r_vel = vec![0.0f32; 3 * n];
+        let state = if plant {
+            [q[0], q[1], q[2], qd[0], qd[1], qd[2], 0.0, 0.0, 0.0]
+        } else {
+            let (x, u) = measurement(k, &mut rng);
+            applied = u;
+            x
+        };
         let input = TickInput {
             now_ns: k as u64 * 20_000_000,
             state,
@@ -281,13 +296,31 @@ fn warm_start_study(h: usize, j: usize, n: usize, args: &Args) -> Result<String>
             },
         };
         let mut row = [[f64::NAN; 6]; 2];
+        let mut master = None;
         for (wi, ki, c) in &mut ctrls {
             if let Ok(sol) = c.step(&input) {
                 row[*wi][*ki] = f64::from(sol.status.final_cost);
+                if *wi == 0 && *ki == 5 {
+                    master = Some(sol.command);
+                }
             }
             c.learn();
         }
-        if row[0][5].is_nan() || k < args.warmup.min(100) {
+        if plant {
+            // The machine: joint k moves by step_k * (relu(u + w) - relu(w - u)) per period.
+            let cmd = master.map_or([0.0, 0.0, 0.0, cfg.gears.rpm[0]], |c| {
+                [c.valves[0], c.valves[1], c.valves[2], c.engine_rpm]
+            });
+            let w_n = (cmd[3] - 1000.0) / 900.0;
+            for j in 0..3 {
+                let u = cmd[j];
+                let dq = step[j] * ((u + w_n).max(0.0) - (w_n - u).max(0.0));
+                q[j] += dq;
+                qd[j] = dq / 0.02;
+            }
+            applied = cmd;
+        }
+        if k < warmup || row[0][5].is_nan() {
             continue;
         }
         measured += 1;
@@ -298,7 +331,7 @@ fn warm_start_study(h: usize, j: usize, n: usize, args: &Args) -> Result<String>
         }
         if let Some(ki) = (0..6).find(|&ki| row[1][ki] <= row[0][5]) {
             reach += f64::from(ks[ki]);
-            reach_count += 1;
+            reached += 1;
         }
     }
     let m = measured.max(1) as f64;
@@ -309,29 +342,51 @@ fn warm_start_study(h: usize, j: usize, n: usize, args: &Args) -> Result<String>
             .join(",")
     };
     Ok(format!(
-        "{{\"study\":\"warm-start\",\"h\":{h},\"j\":{j},\"N\":{n},\"iterations\":[1,2,5,10,20,30],\"cold_cost\":[{}],\"warm_cost\":[{}],\"warm_iterations_to_cold30\":{:.2},\"warm_reached_cold30_fraction\":{:.3},\"ticks\":{measured}}}",
+        concat!(
+            "{{\"study\":\"warm-start\",\"model\":\"{}\",\"h\":{},\"j\":{},\"N\":{},",
+            "\"iterations\":[1,2,5,10,20,30],\"cold_cost\":[{}],\"warm_cost\":[{}],",
+            "\"warm_iterations_to_cold30\":{:.2},\"warm_reached_cold30_fraction\":{:.3},\"ticks\":{}}}"
+        ),
+        label,
+        cfg.model.history_len,
+        cfg.model.hidden,
+        n,
         fmt(&cost[0]),
         fmt(&cost[1]),
-        if reach_count > 0 {
-            reach / reach_count as f64
+        if reached > 0 {
+            reach / reached as f64
         } else {
             f64::NAN
         },
-        reach_count as f64 / m,
+        reached as f64 / m,
+        measured,
     ))
+}
+
+fn warm_start_studies(args: &Args) -> Result<()> {
+    let ticks = args.ticks.min(600);
+    let (cfg, w) = setup(20, 128, 10, args.simd)?;
+    println!("{}", warm_start_study("random", &cfg, &w, false, ticks)?);
+    let w = controller::model::synthetic::flow_model(10, [0.01, 0.01, -0.01]);
+    let mut cfg = ControllerConfig::for_dims(1, 10, w.meta.hidden);
+    cfg.simd = args.simd;
+    cfg.online.enabled = false;
+    println!("{}", warm_start_study("flow", &cfg, &w, true, ticks)?);
+    Ok(())
 }
 
 fn main() -> Result<()> {
     let args = parse_args()?;
+    match args.study.as_deref() {
+        None => {}
+        Some("warm-start") => return warm_start_studies(&args),
+        Some(other) => bail!("unknown study {other}"),
+    }
     for &(h, j, n) in &CONFIGS {
         if args.only.is_some_and(|o| o != (h, j, n)) {
             continue;
         }
-        let line = match args.study.as_deref() {
-            None => bench(h, j, n, &args)?,
-            Some("warm-start") => warm_start_study(h, j, n, &args)?,
-            Some(other) => bail!("unknown study {other}"),
-        };
+        let line = bench(h, j, n, &args)?;
         if args.json {
             println!("{line}");
         } else {

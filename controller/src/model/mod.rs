@@ -3,6 +3,7 @@
 
 pub mod meta;
 pub mod ssmp;
+pub mod synthetic;
 pub mod weights;
 
 /// Joints: swing, boom, arm.

@@ -456,53 +456,10 @@ fn adaptive_step_shrinks_near_the_reference() {
     assert_eq!(sol.status.termination, Termination::Converged);
 }
 
-/// A hand-made model whose joints move by `k (relu(u + w) - relu(w - u))` per step, `w` the
-/// normalised engine speed: more motion per valve opening at a higher gear, none at `u = 0`.
+/// The synthetic flow model: more motion per valve opening at a higher gear, none at `u = 0`.
 fn gear_model(n: usize) -> (ControllerConfig, SsmpWeights) {
-    let h = 1;
-    let j = 2 * JOINTS * n;
-    let mut meta = ModelMeta::new(h, n, j, 20);
-    meta.output_min = vec![-1.0; JOINTS * n];
-    meta.output_max = vec![1.0; JOINTS * n];
-    let mut w = SsmpWeights::random(meta, 0);
-    for t in [
-        &mut w.lstm_w_ih,
-        &mut w.lstm_w_hh,
-        &mut w.lstm_b_ih,
-        &mut w.lstm_b_hh,
-        &mut w.g1_w,
-        &mut w.g1_b,
-        &mut w.g2_w,
-        &mut w.g2_b,
-        &mut w.g3_w,
-        &mut w.g3_b,
-    ] {
-        t.fill(0.0);
-    }
-    let ld = j + INPUT_DIM * n;
-    let k_step = 0.02f32; // rad per step at full flow
-    for i in 0..n {
-        for q in 0..JOINTS {
-            let a = 2 * (i * JOINTS + q);
-            let (cu, cw) = (j + i * INPUT_DIM + q, j + i * INPUT_DIM + 3);
-            // Normalised: u = 2 u_n - 1, w = w_n.  A = u + w, B = w - u.
-            w.g1_w[a * ld + cu] = 2.0;
-            w.g1_w[a * ld + cw] = 1.0;
-            w.g1_b[a] = -1.0;
-            w.g1_w[(a + 1) * ld + cu] = -2.0;
-            w.g1_w[(a + 1) * ld + cw] = 1.0;
-            w.g1_b[a + 1] = 1.0;
-            w.g2_w[a * j + a] = 1.0;
-            w.g2_w[(a + 1) * j + a + 1] = 1.0;
-            // Output (normalised over [-1, 1]): dq = 2 z - 1, so z = 0.5 + dq / 2.
-            for later in i..n {
-                let o = later * JOINTS + q;
-                w.g3_w[o * j + a] = 0.5 * k_step;
-                w.g3_w[o * j + a + 1] = -0.5 * k_step;
-            }
-        }
-    }
-    w.g3_b.fill(0.5);
+    let w = crate::model::synthetic::flow_model(n, [0.02; JOINTS]);
+    let (h, j) = (w.meta.history_len, w.meta.hidden);
     let mut cfg = ControllerConfig::for_dims(h, n, j);
     cfg.online.enabled = false;
     cfg.nmpc.velocity_weight = [0.0; JOINTS];
