@@ -26,6 +26,14 @@
 //! lowers the position term; at rest on the target the position terms are equal and the engine
 //! term `c (w / 1000)^2` picks the lowest gear.
 //!
+//! # Tuning
+//! Eq. 12 scales the step by the position error in rad once it is below
+//! `error_threshold_rad`, and the paper starts every solve from zero: the command near the
+//! target is then roughly `step_size * error^2`-sized, so `step_size` must be large enough to
+//! act on the smallest error that matters (see the closed-loop test on the synthetic flow
+//! model, which settles within 5 mrad with `step_size = 20`, `error_threshold_rad = 0.02`).
+//! The warm start removes most of that sensitivity (`nmpc-bench --study warm-start`).
+//!
 //! # Status and errors
 //! Every solve returns a [`SolveStatus`] (iterations, initial and final cost, converged or
 //! stopped at the iteration limit, gear costs). A non-finite input, prediction, cost, gradient
@@ -857,7 +865,8 @@ impl Nmpc {
 
     /// Cost and gradient (w.r.t. the physical valve inputs, `3N` written time-major into
     /// `grad`) of an arbitrary valve sequence at `gear`, at the prepared tick. For gradient
-    /// checks and diagnostics; leaves the controller's solution untouched.
+    /// checks and diagnostics: it overwrites the buffers behind [`Self::sequence`] and
+    /// [`Self::prediction`] (the returned [`Solution`] of the tick stays valid).
     ///
     /// # Errors
     /// Without a prepared tick, or for non-finite results.

@@ -630,3 +630,67 @@ fn online_model_learns_a_constant_disturbance() {
     let first = first_loss.expect("trained");
     assert!(last_loss < 0.2 * first, "loss {first} -> {last_loss}");
 }
+
+#[test]
+fn closed_loop_on_the_flow_machine_reaches_the_target_and_idles_low() {
+    // The machine the synthetic model describes (joint k moves by step_k (relu(u + w) -
+    // relu(w - u)) per period); the model lacks the motion between t-1 and t, a real mismatch.
+    let n = 10;
+    let step = [0.01f32, 0.01, -0.01];
+    let w = crate::model::synthetic::flow_model(n, step);
+    let mut cfg = ControllerConfig::for_dims(1, n, w.meta.hidden);
+    cfg.online.enabled = false;
+    cfg.nmpc.velocity_weight = [1e-3; JOINTS];
+    // Eq. 12 scales the step by the error (rad) below the threshold; with a cold start every
+    // tick, the step must be large enough to still act on a 1 cm-scale error.
+    cfg.nmpc.step_size = 20.0;
+    cfg.nmpc.error_threshold_rad = 0.02;
+    let mut c = Nmpc::new(&cfg, &w).unwrap();
+    let mut q = [0.0f32; 3];
+    let mut applied = [0.0, 0.0, 0.0, 1150.0];
+    let target = [0.4f32, -0.3, -0.5];
+    let r_pos: Vec<f32> = (0..3 * n).map(|i| target[i % 3]).collect();
+    let r_vel = vec![0.0f32; 3 * n];
+    let mut high_seen = false;
+    for k in 0..400u64 {
+        let input = TickInput {
+            now_ns: k * DT_NS,
+            state: [q[0], q[1], q[2], 0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
+            applied,
+            reference: Reference {
+                position_rad: &r_pos,
+                velocity_rad_s: &r_vel,
+            },
+        };
+        let cmd = match c.step(&input) {
+            Ok(sol) => sol.command,
+            Err(StepError::HistoryNotReady { .. }) => Command {
+                valves: [0.0; 3],
+                engine_rpm: 1150.0,
+                gear: Gear::Low,
+            },
+            Err(e) => panic!("{e}"),
+        };
+        high_seen |= cmd.gear == Gear::High;
+        let w_n = (cmd.engine_rpm - 1000.0) / 900.0;
+        for j in 0..3 {
+            let u = cmd.valves[j];
+            q[j] += step[j] * ((u + w_n).max(0.0) - (w_n - u).max(0.0));
+        }
+        applied = [cmd.valves[0], cmd.valves[1], cmd.valves[2], cmd.engine_rpm];
+    }
+    for j in 0..3 {
+        assert!(
+            (q[j] - target[j]).abs() < 0.005,
+            "joint {j}: {} vs {}",
+            q[j],
+            target[j]
+        );
+    }
+    assert!(high_seen, "a 0.5 rad move should use the high gear");
+    assert_eq!(
+        c.gear(),
+        Gear::Low,
+        "at rest on the target the engine idles low"
+    );
+}
