@@ -68,24 +68,27 @@ fn main() -> Result<()> {
     }
     let mut schedule = parse_payload_schedule(&args.payload_at)?;
     schedule.sort_by(|a, b| a.0.total_cmp(&b.0));
-    let transport = match (&args.can, &args.udp) {
-        (Some(iface), None) => Transport::Can(
-            socketcan::tokio::CanSocket::open(iface)
-                .with_context(|| format!("opening SocketCAN interface {iface}"))?,
-        ),
-        (None, Some(spec)) => {
-            let (listen, peer) = parse_udp(spec)?;
-            let sock =
-                std::net::UdpSocket::bind(listen).with_context(|| format!("binding {listen}"))?;
-            sock.set_nonblocking(true)?;
-            Transport::Udp { sock, peer, seq: 0 }
-        }
-        _ => bail!("give --can IFACE or --udp LISTEN:PEER (or the bench subcommand)"),
-    };
+    // Tokio sockets register with the reactor when they are opened: open them inside it.
     let rt = tokio::runtime::Builder::new_current_thread()
         .enable_all()
         .build()?;
-    rt.block_on(run(tables, transport, schedule, args.duration_s))
+    rt.block_on(async {
+        let transport = match (&args.can, &args.udp) {
+            (Some(iface), None) => Transport::Can(
+                socketcan::tokio::CanSocket::open(iface)
+                    .with_context(|| format!("opening SocketCAN interface {iface}"))?,
+            ),
+            (None, Some(spec)) => {
+                let (listen, peer) = parse_udp(spec)?;
+                let sock = std::net::UdpSocket::bind(listen)
+                    .with_context(|| format!("binding {listen}"))?;
+                sock.set_nonblocking(true)?;
+                Transport::Udp { sock, peer, seq: 0 }
+            }
+            _ => bail!("give --can IFACE or --udp LISTEN:PEER (or the bench subcommand)"),
+        };
+        run(tables, transport, schedule, args.duration_s).await
+    })
 }
 
 fn parse_payload_schedule(items: &[String]) -> Result<Vec<(f64, f64)>> {
@@ -282,9 +285,20 @@ fn bench(tables: &MachineTables, seconds: f64) -> Result<()> {
             0.95 * (0.9 * t + 1.0).sin(),
         ]
     };
-    // Bare physics.
+    // Bare physics, after a short warm-up (page faults, caches, frequency ramp).
     let mut physics = Physics::new(&tables.plant, &tables.kinematics)?;
     let dt = physics.dt();
+    for i in 0..(2.0 / dt) as u64 {
+        let t = i as f64 * dt;
+        physics.step(
+            &Inputs {
+                valves: commands(t),
+                engine_speed_rpm: 1750.0,
+            },
+            dt,
+        );
+    }
+    let mut physics = Physics::new(&tables.plant, &tables.kinematics)?;
     let steps = (seconds / dt).round() as u64;
     let t0 = Instant::now();
     for i in 0..steps {
