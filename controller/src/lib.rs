@@ -13,6 +13,7 @@
 //! - [`online`]: the online model H, its sample ring and mini-batch SGD.
 //! - [`nmpc`]: the controller: history, residual samples, GD, gear, status.
 //! - [`pid`]: PID with dead-zone compensation and anti-windup at a fixed gear.
+//! - [`metrics`]: RMSE and ARMSE of predictions (eq. 13).
 //! - [`kernels`]: GEMM / sparse / dot / LSTM-cell kernels, AVX-512, AVX2 + FMA, portable.
 //! - [`align`], [`rng`]: aligned buffers, a seeded generator.
 //! - [`train`] (feature `train`): candle `SsmpNet`, normalisation, loss, Adam step, export.
@@ -35,6 +36,7 @@ pub mod align;
 pub mod config;
 pub mod error;
 pub mod kernels;
+pub mod metrics;
 pub mod model;
 pub mod nmpc;
 pub mod online;
