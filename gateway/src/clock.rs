@@ -1,0 +1,155 @@
+//! [`Clock`]: the one time source of the gateway. The core is driven by the timestamps the
+//! shell passes in; it reads the clock only to measure how long the controller step took
+//! (the budget check) and to turn monotonic time into the UNIX time the supervisory link
+//! stamps its datagrams with.
+//!
+//! - [`Clock::monotonic`]: real time (`std::time::Instant`), for the real-time shell.
+//! - [`Clock::simulated`]: a shared counter the lockstep shell advances; a controller step
+//!   takes zero simulated time unless a test advances it, so simulated runs are
+//!   bit-for-bit repeatable whatever the CPU.
+//! - [`Clock::replay`]: simulated time positioned at the log's record times.
+
+use std::sync::Arc;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::time::{Instant, SystemTime, UNIX_EPOCH};
+
+/// UNIX time (ns) that simulated time 0 maps to: 2026-01-01T00:00:00Z, so link timestamps in
+/// simulation look like real ones.
+pub const SIM_EPOCH_UNIX_NS: u64 = 1_767_225_600_000_000_000;
+
+/// A handle on simulated time; clones share it.
+#[derive(Debug, Clone, Default)]
+pub struct SimTime(Arc<AtomicU64>);
+
+impl SimTime {
+    /// Simulated time 0.
+    #[must_use]
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    /// Current simulated time, ns.
+    #[must_use]
+    pub fn now_ns(&self) -> u64 {
+        self.0.load(Ordering::Acquire)
+    }
+
+    /// Sets the time (never backwards: an earlier value is ignored).
+    pub fn set_ns(&self, t_ns: u64) {
+        self.0.fetch_max(t_ns, Ordering::AcqRel);
+    }
+
+    /// Advances the time by `dt_ns` (a test's "the step took this long").
+    pub fn advance_ns(&self, dt_ns: u64) {
+        self.0.fetch_add(dt_ns, Ordering::AcqRel);
+    }
+}
+
+#[derive(Debug, Clone)]
+enum Source {
+    Monotonic {
+        origin: Instant,
+        unix_at_origin_ns: u64,
+    },
+    Simulated(SimTime),
+}
+
+/// Monotonic real time, simulated time or log-replay time.
+#[derive(Debug, Clone)]
+pub struct Clock {
+    source: Source,
+}
+
+impl Clock {
+    /// Real monotonic time; 0 is now. The UNIX offset is read once from the system clock, so
+    /// a later wall-clock step does not move the core's time base.
+    #[must_use]
+    pub fn monotonic() -> Self {
+        let origin = Instant::now();
+        let unix_at_origin_ns = SystemTime::now()
+            .duration_since(UNIX_EPOCH)
+            .map_or(0, |d| u64::try_from(d.as_nanos()).unwrap_or(u64::MAX));
+        Self {
+            source: Source::Monotonic {
+                origin,
+                unix_at_origin_ns,
+            },
+        }
+    }
+
+    /// Simulated time driven through `time`.
+    #[must_use]
+    pub fn simulated(time: SimTime) -> Self {
+        Self {
+            source: Source::Simulated(time),
+        }
+    }
+
+    /// Replay time: simulated time the replayer sets to each record's time.
+    #[must_use]
+    pub fn replay(time: SimTime) -> Self {
+        Self::simulated(time)
+    }
+
+    /// `true` for real time.
+    #[must_use]
+    pub const fn is_real_time(&self) -> bool {
+        matches!(self.source, Source::Monotonic { .. })
+    }
+
+    /// Now, ns on this clock's monotonic scale.
+    #[must_use]
+    pub fn now_ns(&self) -> u64 {
+        match &self.source {
+            Source::Monotonic { origin, .. } => {
+                u64::try_from(origin.elapsed().as_nanos()).unwrap_or(u64::MAX)
+            }
+            Source::Simulated(t) => t.now_ns(),
+        }
+    }
+
+    /// UNIX time (ns) of monotonic time `mono_ns`.
+    #[must_use]
+    pub const fn unix_ns(&self, mono_ns: u64) -> u64 {
+        match &self.source {
+            Source::Monotonic {
+                unix_at_origin_ns, ..
+            } => unix_at_origin_ns.saturating_add(mono_ns),
+            Source::Simulated(_) => SIM_EPOCH_UNIX_NS.saturating_add(mono_ns),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn simulated_time_is_shared_and_monotone() {
+        let t = SimTime::new();
+        let c = Clock::simulated(t.clone());
+        assert_eq!(c.now_ns(), 0);
+        t.set_ns(5_000);
+        t.set_ns(1_000);
+        assert_eq!(c.now_ns(), 5_000);
+        t.advance_ns(20);
+        assert_eq!(c.now_ns(), 5_020);
+        assert_eq!(c.unix_ns(1), SIM_EPOCH_UNIX_NS + 1);
+        assert!(!c.is_real_time());
+    }
+
+    #[test]
+    fn monotonic_time_moves_forward_and_maps_to_unix() {
+        let c = Clock::monotonic();
+        let a = c.now_ns();
+        std::thread::sleep(std::time::Duration::from_millis(2));
+        let b = c.now_ns();
+        assert!(b >= a + 1_000_000);
+        let unix_now = SystemTime::now()
+            .duration_since(UNIX_EPOCH)
+            .unwrap()
+            .as_nanos() as u64;
+        let diff = unix_now.abs_diff(c.unix_ns(b));
+        assert!(diff < 1_000_000_000, "{diff}");
+    }
+}

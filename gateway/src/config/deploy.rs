@@ -1,0 +1,366 @@
+//! The deployment tables: `[controller]`, `[task]`, `[collect]`, `[link]`, `[transport]`,
+//! `[logging]`, `[sim]`.
+
+use serde::Deserialize;
+
+use super::machine::{Gear, MachineConfig};
+use super::{in_range, in_range_u, interval};
+use crate::error::ConfigError;
+
+/// `[task]`: turning goals into references and deciding when a waypoint is reached.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TaskConfig {
+    /// Waypoint task run at start (relative to the config file); absent: wait for goals.
+    #[serde(default)]
+    pub file: Option<String>,
+    /// A waypoint is reached when every joint is within this of its target (rad) …
+    pub reach_tolerance_rad: f64,
+    /// … and every joint is slower than this (rad/s) …
+    pub settle_speed_rad_s: f64,
+    /// … continuously for this long (ms).
+    pub settle_ms: u32,
+    /// A waypoint not reached this long after its reference arrived fails the task (s).
+    pub waypoint_timeout_s: f64,
+    /// Pause at a grasp or release waypoint while the grapple closes or opens (ms).
+    pub dwell_ms: u32,
+    /// Payload attached at a grasp waypoint (kg, simulation payload message).
+    pub payload_kg: f64,
+    /// Ramp time of the payload message (ms).
+    pub payload_ramp_ms: u32,
+    /// Speed limit of a joint-target goal (rad/s) — task waypoints carry their own.
+    pub joint_goal_speed_rad_s: f64,
+    /// Acceleration limit of every reference (rad/s²).
+    pub accel_rad_s2: f64,
+}
+
+impl TaskConfig {
+    pub(crate) fn validate(&self) -> Result<(), ConfigError> {
+        in_range(
+            "task.reach_tolerance_rad",
+            self.reach_tolerance_rad,
+            1e-4,
+            0.5,
+        )?;
+        in_range(
+            "task.settle_speed_rad_s",
+            self.settle_speed_rad_s,
+            1e-4,
+            1.0,
+        )?;
+        in_range_u("task.settle_ms", u64::from(self.settle_ms), 0, 10_000)?;
+        in_range(
+            "task.waypoint_timeout_s",
+            self.waypoint_timeout_s,
+            1.0,
+            3600.0,
+        )?;
+        in_range_u("task.dwell_ms", u64::from(self.dwell_ms), 0, 60_000)?;
+        in_range("task.payload_kg", self.payload_kg, 0.0, 64_255.0)?;
+        in_range_u(
+            "task.payload_ramp_ms",
+            u64::from(self.payload_ramp_ms),
+            0,
+            65_535,
+        )?;
+        in_range(
+            "task.joint_goal_speed_rad_s",
+            self.joint_goal_speed_rad_s,
+            0.01,
+            2.0,
+        )?;
+        in_range("task.accel_rad_s2", self.accel_rad_s2, 0.01, 20.0)
+    }
+}
+
+/// What collect mode excites.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum CollectSchedule {
+    /// Open-loop random sines on the valves only.
+    OpenLoop,
+    /// Random-sine references tracked by the PID baseline only.
+    ClosedLoop,
+    /// Alternate the two, `phase_s` each.
+    Alternate,
+}
+
+/// `[collect.closed_loop]`: random-sine joint references tracked by the PID baseline.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ClosedLoopCollectConfig {
+    /// Amplitude range per joint `[[min, max]; 3]` (deg), about the start pose.
+    pub amplitude_deg: [[f64; 2]; 3],
+    /// Frequency range (Hz).
+    pub frequency_hz: [f64; 2],
+}
+
+/// `[collect]`: data collection for the model (paper §III-B, issue 6).
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CollectConfig {
+    /// Seed of every random draw: the same seed gives the same excitation.
+    pub seed: u64,
+    /// Open loop, closed loop or both in turn.
+    pub schedule: CollectSchedule,
+    /// Length of each phase when alternating (s).
+    pub phase_s: f64,
+    /// Each sine segment lasts a random time in `[min, max]` (s) before new draws.
+    pub segment_s: [f64; 2],
+    /// Open-loop valve amplitude range per joint `[[min, max]; 3]` (fraction of full flow).
+    pub amplitude: [[f64; 2]; 3],
+    /// Open-loop frequency range (Hz).
+    pub frequency_hz: [f64; 2],
+    /// Draw a gear per segment (else `gear` throughout).
+    pub vary_gears: bool,
+    /// Gear when not varied (and of the closed-loop phase).
+    pub gear: Gear,
+    /// The collect volume is the workspace shrunk by this (m): leaving it halts the excitation
+    /// at once, drives back to the start pose and goes on, without a latched fault.
+    pub soft_margin_m: f64,
+    /// And the joint limits shrunk by this (deg).
+    pub soft_joint_margin_deg: f64,
+    /// The closed-loop phase.
+    pub closed_loop: ClosedLoopCollectConfig,
+}
+
+impl CollectConfig {
+    pub(crate) fn validate(&self, m: &MachineConfig) -> Result<(), ConfigError> {
+        in_range("collect.phase_s", self.phase_s, 1.0, 86_400.0)?;
+        interval("collect.segment_s", self.segment_s, 0.1, 600.0)?;
+        for i in 0..3 {
+            interval(
+                &format!("collect.amplitude[{i}]"),
+                self.amplitude[i],
+                0.0,
+                1.0,
+            )?;
+            interval(
+                &format!("collect.closed_loop.amplitude_deg[{i}]"),
+                self.closed_loop.amplitude_deg[i],
+                0.0,
+                180.0,
+            )?;
+        }
+        interval("collect.frequency_hz", self.frequency_hz, 0.001, 10.0)?;
+        interval(
+            "collect.closed_loop.frequency_hz",
+            self.closed_loop.frequency_hz,
+            0.001,
+            5.0,
+        )?;
+        in_range("collect.soft_margin_m", self.soft_margin_m, 0.0, 5.0)?;
+        let span = (m.boom_limits_deg[1] - m.boom_limits_deg[0])
+            .min(m.arm_limits_deg[1] - m.arm_limits_deg[0]);
+        in_range(
+            "collect.soft_joint_margin_deg",
+            self.soft_joint_margin_deg,
+            0.0,
+            span / 2.0 - 1.0,
+        )
+    }
+}
+
+/// `[link]`: the supervisory UDP link to the remote station.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LinkConfig {
+    /// Off: no endpoint, goals and modes only from the task file / the local API.
+    pub enabled: bool,
+    /// UDP address the gateway listens on (`host:port`).
+    pub listen: String,
+    /// Where telemetry goes; absent: to the last authenticated sender.
+    #[serde(default)]
+    pub peer: Option<String>,
+    /// Pre-shared key file (64 hex digits, owner-only permissions), relative to the config.
+    pub key_file: String,
+    /// Authentication suite: "chacha20poly1305" or "hmac-sha256".
+    pub suite: drivers::link::AuthSuite,
+    /// Oldest acceptable datagram (ms, sender's timestamp against ours).
+    pub max_age_ms: u32,
+    /// Largest tolerated lead of the sender's clock (ms).
+    pub max_future_ms: u32,
+    /// Telemetry period (ms): 20 to 100 (50 to 10 Hz).
+    pub telemetry_period_ms: u32,
+}
+
+impl LinkConfig {
+    pub(crate) fn validate(&self, s: &super::SafetyConfig) -> Result<(), ConfigError> {
+        if self.enabled && self.key_file.trim().is_empty() {
+            return Err(ConfigError::field(
+                "link.key_file",
+                "\"\"",
+                "must name the key file when the link is enabled",
+            ));
+        }
+        if self.enabled && self.listen.parse::<std::net::SocketAddr>().is_err() {
+            return Err(ConfigError::field(
+                "link.listen",
+                &self.listen,
+                "must be host:port",
+            ));
+        }
+        if let Some(p) = &self.peer
+            && p.parse::<std::net::SocketAddr>().is_err()
+        {
+            return Err(ConfigError::field("link.peer", p, "must be host:port"));
+        }
+        in_range_u("link.max_age_ms", u64::from(self.max_age_ms), 1, 60_000)?;
+        in_range_u(
+            "link.max_future_ms",
+            u64::from(self.max_future_ms),
+            0,
+            60_000,
+        )?;
+        in_range_u(
+            "link.telemetry_period_ms",
+            u64::from(self.telemetry_period_ms),
+            20,
+            100,
+        )?;
+        if self.max_age_ms > s.link_timeout_ms {
+            return Err(ConfigError::field(
+                "link.max_age_ms",
+                self.max_age_ms,
+                "must not exceed safety.link_timeout_ms (a datagram older than the timeout cannot prove the link alive)",
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// How the gateway reaches the CAN bus.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum TransportKind {
+    /// SocketCAN interface `interface`.
+    Socketcan,
+    /// CAN-over-UDP (cannelloni) between `tunnel_listen` and `tunnel_peer`.
+    UdpTunnel,
+    /// The in-process bus of the lockstep simulation (`gateway demo`, tests).
+    InProcess,
+}
+
+/// `[transport]`.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TransportConfig {
+    /// Which transport.
+    pub kind: TransportKind,
+    /// Interface name (SocketCAN) or label of the bus in the log (`/can/<interface>/rx`).
+    pub interface: String,
+    /// Tunnel: local UDP address.
+    #[serde(default)]
+    pub tunnel_listen: Option<String>,
+    /// Tunnel: the cab computer's UDP address.
+    #[serde(default)]
+    pub tunnel_peer: Option<String>,
+}
+
+impl TransportConfig {
+    pub(crate) fn validate(&self) -> Result<(), ConfigError> {
+        let ok_name = !self.interface.is_empty()
+            && self.interface.len() <= 15
+            && self
+                .interface
+                .chars()
+                .all(|c| c.is_ascii_alphanumeric() || c == '_' || c == '-' || c == '.');
+        if !ok_name {
+            return Err(ConfigError::field(
+                "transport.interface",
+                &self.interface,
+                "must be 1 to 15 characters [A-Za-z0-9_.-] (a Linux interface name)",
+            ));
+        }
+        if self.kind == TransportKind::UdpTunnel {
+            for (name, v) in [
+                ("transport.tunnel_listen", &self.tunnel_listen),
+                ("transport.tunnel_peer", &self.tunnel_peer),
+            ] {
+                match v {
+                    Some(a) if a.parse::<std::net::SocketAddr>().is_ok() => {}
+                    Some(a) => return Err(ConfigError::field(name, a, "must be host:port")),
+                    None => {
+                        return Err(ConfigError::field(
+                            name,
+                            "(absent)",
+                            "is required for kind = \"udp_tunnel\"",
+                        ));
+                    }
+                }
+            }
+        }
+        Ok(())
+    }
+}
+
+/// MCAP chunk compression.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Compression {
+    /// zstd.
+    Zstd,
+    /// lz4.
+    Lz4,
+    /// Uncompressed chunks.
+    None,
+}
+
+/// `[logging]`: the MCAP field log.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LoggingConfig {
+    /// Write a log at all.
+    pub enabled: bool,
+    /// Directory of the log files (relative to the config file's directory, or absolute).
+    pub dir: String,
+    /// A chunk is closed at least this often (ms, at most 1000): a crash loses at most this.
+    pub chunk_period_ms: u32,
+    /// Chunk compression.
+    pub compression: Compression,
+    /// Records queued between the tick and the writer thread; beyond it records are dropped
+    /// and counted, never blocking the tick.
+    pub queue_records: u32,
+}
+
+impl LoggingConfig {
+    pub(crate) fn validate(&self) -> Result<(), ConfigError> {
+        if self.enabled && self.dir.trim().is_empty() {
+            return Err(ConfigError::field(
+                "logging.dir",
+                "\"\"",
+                "must name a directory",
+            ));
+        }
+        in_range_u(
+            "logging.chunk_period_ms",
+            u64::from(self.chunk_period_ms),
+            10,
+            1000,
+        )?;
+        in_range_u(
+            "logging.queue_records",
+            u64::from(self.queue_records),
+            64,
+            10_000_000,
+        )
+    }
+}
+
+/// `[sim]`: the lockstep simulation shell.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SimConfig {
+    /// Stop the simulation after this much simulated time (s).
+    pub max_duration_s: f64,
+    /// Seconds of simulated time at rest before the task starts (sensors settle, the
+    /// estimator fills its windows and the controller its history).
+    pub settle_s: f64,
+}
+
+impl SimConfig {
+    pub(crate) fn validate(&self) -> Result<(), ConfigError> {
+        in_range("sim.max_duration_s", self.max_duration_s, 0.1, 1e7)?;
+        in_range("sim.settle_s", self.settle_s, 0.0, 60.0)
+    }
+}

@@ -1,0 +1,184 @@
+use std::path::Path;
+
+use super::*;
+
+fn configs() -> &'static Path {
+    Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/../configs"))
+}
+
+fn machine_text() -> String {
+    std::fs::read_to_string(configs().join("excavator-22t.toml")).unwrap()
+}
+
+fn parse(text: &str) -> Result<GatewayConfig, ConfigError> {
+    GatewayConfig::from_toml_str(text, configs())
+}
+
+#[test]
+fn shipped_configs_load_and_validate() {
+    for f in ["excavator-22t.toml", "demo.toml", "bench-vcan.toml"] {
+        let c = GatewayConfig::load(&configs().join(f)).unwrap_or_else(|e| panic!("{f}: {e}"));
+        assert_eq!(c.machine.period_ms, 20);
+        assert!(c.plant.is_some(), "{f}");
+    }
+    let demo = GatewayConfig::embedded_demo(configs()).unwrap();
+    assert_eq!(demo.transport.kind, TransportKind::InProcess);
+    assert!(!demo.link.enabled);
+    assert_eq!(demo.task.payload_kg, 1500.0);
+    assert_eq!(demo.task.file.as_deref(), Some("tasks/scrap-handling.toml"));
+    // The include kept the machine's tables.
+    assert_eq!(demo.bus.gateway_address, 0x27);
+    assert_eq!(demo.logging.compression, Compression::Zstd);
+    assert!(demo.source.merged_text.contains("[machine]"));
+    let bench = GatewayConfig::load(&configs().join("bench-vcan.toml")).unwrap();
+    assert_eq!(bench.transport.interface, "vcan0");
+    assert_eq!(
+        bench.resolve_path(&bench.link.key_file),
+        configs().join("bench-link.key")
+    );
+}
+
+#[test]
+fn calibration_agrees_with_the_simulated_machine() {
+    // The gateway's mount offsets are its calibration; the plant's are the truth. In the
+    // shipped file they agree, so the simulated machine reads true angles.
+    let c = GatewayConfig::load(&configs().join("excavator-22t.toml")).unwrap();
+    let p = c.plant.as_ref().unwrap();
+    assert_eq!(
+        c.sensors.boom_mount_offset_deg,
+        p.sensors.boom_inclinometer.mount_offset_deg
+    );
+    assert_eq!(
+        c.sensors.arm_mount_offset_deg,
+        p.sensors.arm_inclinometer.mount_offset_deg
+    );
+    for j in 0..3 {
+        assert_eq!(
+            c.machine.valve_dead_zone[j],
+            [
+                p.valves.swing.dead_zone,
+                p.valves.boom.dead_zone,
+                p.valves.arm.dead_zone
+            ][j]
+        );
+    }
+}
+
+#[test]
+fn unknown_keys_fail_at_every_level_with_the_key_named() {
+    for (table, key) in [
+        ("[machine]", "colour"),
+        ("[safety.reset]", "speed"),
+        ("[workspace.cab_keep_out]", "w_m"),
+        ("[collect.closed_loop]", "x"),
+    ] {
+        let t = machine_text().replacen(table, &format!("{table}\n{key} = 1"), 1);
+        let e = parse(&t).unwrap_err().to_string();
+        assert!(e.contains(key), "{table}: {e}");
+    }
+    let e = parse(&format!("{}\n[bogus]\na = 1\n", machine_text()))
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("bogus"), "{e}");
+}
+
+#[test]
+fn errors_name_the_field_path_and_the_value() {
+    let cases = [
+        (
+            "link_timeout_ms = 500",
+            "link_timeout_ms = 5",
+            "safety.link_timeout_ms = 5",
+        ),
+        (
+            "rate_margin = 1.5",
+            "rate_margin = nan",
+            "safety.rate_margin = NaN",
+        ),
+        (
+            "height_max_m = 8.5",
+            "height_max_m = -1.0",
+            "workspace.height_max_m = -1",
+        ),
+        (
+            "velocity_window_ms = 100",
+            "velocity_window_ms = 10",
+            "sensors.velocity_window_ms = 10",
+        ),
+        (
+            "start_pose_deg = [0.0, 35.0, -100.0]",
+            "start_pose_deg = [0.0, 60.0, -100.0]",
+            "machine.start_pose_deg",
+        ),
+        (
+            "reach_tolerance_rad = 0.02",
+            "reach_tolerance_rad = 0.0",
+            "task.reach_tolerance_rad = 0",
+        ),
+        (
+            "segment_s = [3.0, 10.0]",
+            "segment_s = [10.0, 3.0]",
+            "collect.segment_s",
+        ),
+        (
+            "telemetry_period_ms = 50",
+            "telemetry_period_ms = 5",
+            "link.telemetry_period_ms = 5",
+        ),
+        (
+            "interface = \"can0\"",
+            "interface = \"can 0\"",
+            "transport.interface = can 0",
+        ),
+        (
+            "gears_rpm = [1150.0, 1450.0, 1750.0]",
+            "gears_rpm = [1150.0, 1450.0, 1800.0]",
+            "gears",
+        ),
+        (
+            "max_overruns = 3",
+            "max_overruns = 60",
+            "safety.max_overruns = 60",
+        ),
+    ];
+    for (from, to, want) in cases {
+        let t = machine_text();
+        assert!(t.contains(from), "{from}");
+        let e = parse(&t.replacen(from, to, 1)).unwrap_err().to_string();
+        assert!(e.contains(want), "{to}: {e}");
+    }
+    // Another crate's table: its own validation, its field path.
+    let e = parse(&machine_text().replacen("step_size = 0.5", "step_size = -1.0", 1))
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("controller.nmpc.step_size"), "{e}");
+    let e = parse(&machine_text().replacen("gateway_address = 0x27", "gateway_address = 0xFF", 1))
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("bus.gateway_address"), "{e}");
+}
+
+#[test]
+fn missing_files_and_bad_includes_are_clear_errors() {
+    let e = GatewayConfig::load(Path::new("/nonexistent/gw.toml"))
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("/nonexistent/gw.toml"), "{e}");
+    let e = parse("include = \"nope.toml\"\n").unwrap_err().to_string();
+    assert!(e.contains("nope.toml"), "{e}");
+    let e = parse("include = 3\n").unwrap_err().to_string();
+    assert!(e.contains("include"), "{e}");
+    let e = parse("[machine\n").unwrap_err().to_string();
+    assert!(e.contains("<text>"), "{e}");
+}
+
+#[test]
+fn include_merges_key_by_key() {
+    let mut base: toml::Table = "[a]\nx = 1\ny = 2\n[b]\nz = 3\n".parse().unwrap();
+    let over: toml::Table = "[a]\ny = 5\n[c]\nw = 1\n".parse().unwrap();
+    merge(&mut base, over);
+    assert_eq!(base["a"]["x"].as_integer(), Some(1));
+    assert_eq!(base["a"]["y"].as_integer(), Some(5));
+    assert_eq!(base["b"]["z"].as_integer(), Some(3));
+    assert_eq!(base["c"]["w"].as_integer(), Some(1));
+}

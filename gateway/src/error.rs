@@ -1,0 +1,99 @@
+//! The crate's error type, [`GatewayError`], and the configuration error, [`ConfigError`].
+//!
+//! Start-up errors (config, key file, model) allocate and carry the file and field they are
+//! about. Nothing on the tick path returns an error: a bad frame, datagram or controller output
+//! becomes a counted drop or a latched fault ([`crate::safety::Fault`], which is `Copy`).
+
+use thiserror::Error;
+
+/// A configuration value broke a rule. `path` is the full TOML path (`safety.link_timeout_ms`).
+#[derive(Debug, Clone, PartialEq, Eq, Error)]
+pub enum ConfigError {
+    /// A field's value is outside what the gateway accepts.
+    #[error("{path} = {value}: {rule}")]
+    Field {
+        /// Full TOML path of the field.
+        path: String,
+        /// The offending value, formatted.
+        value: String,
+        /// The rule it broke.
+        rule: String,
+    },
+    /// The text is not TOML, or does not match the schema (unknown key, wrong type, missing key).
+    #[error("{file}: {message}")]
+    Parse {
+        /// File the text came from.
+        file: String,
+        /// The parser's message (names the key and the line).
+        message: String,
+    },
+    /// A file named in the config could not be read.
+    #[error("cannot read {path}: {message}")]
+    Read {
+        /// The file.
+        path: String,
+        /// The I/O error.
+        message: String,
+    },
+    /// A table owned by another crate (`[bus]`, `[plant]`, `[kinematics]`, `[controller]`)
+    /// was rejected by that crate's validation.
+    #[error("{0}")]
+    Table(String),
+}
+
+impl ConfigError {
+    /// A [`ConfigError::Field`].
+    pub(crate) fn field(
+        path: impl Into<String>,
+        value: impl core::fmt::Display,
+        rule: impl Into<String>,
+    ) -> Self {
+        Self::Field {
+            path: path.into(),
+            value: value.to_string(),
+            rule: rule.into(),
+        }
+    }
+}
+
+/// Errors of the gateway library.
+#[derive(Debug, Error)]
+pub enum GatewayError {
+    /// The configuration was rejected.
+    #[error("config: {0}")]
+    Config(#[from] ConfigError),
+    /// The supervisory-link key file was rejected.
+    #[error("link key {path}: {message}")]
+    Key {
+        /// Key file.
+        path: String,
+        /// What is wrong with it.
+        message: String,
+    },
+    /// The control law could not be built (model files, dimensions).
+    #[error("controller: {0}")]
+    Controller(String),
+    /// The simulated plant could not be built.
+    #[error("plant: {0}")]
+    Plant(String),
+    /// An I/O error at the shell's boundary.
+    #[error(transparent)]
+    Io(#[from] std::io::Error),
+}
+
+impl GatewayError {
+    /// `true` when retrying the same operation may succeed (an interrupted or would-block I/O
+    /// call); configuration, key and model errors never are.
+    #[must_use]
+    pub fn is_transient(&self) -> bool {
+        match self {
+            Self::Io(e) => matches!(
+                e.kind(),
+                std::io::ErrorKind::Interrupted
+                    | std::io::ErrorKind::WouldBlock
+                    | std::io::ErrorKind::TimedOut
+            ),
+            _ => false,
+        }
+    }
+}

@@ -1,0 +1,593 @@
+//! The state estimator: joint angles from the inclinometers and the swing encoder, their rates
+//! and accelerations, validity per signal, and the h-step `[X, U]` history of the model.
+//!
+//! # Joint angles (DESIGN.md, docs/contracts.md)
+//! The inclinometers measure pitch against gravity. With `o_b`, `o_a` the calibrated mount
+//! offsets (reading minus the chord's true pitch):
+//! `q_boom = p_boom − o_b` and `q_arm = (p_arm − o_a) − (p_boom − o_b)` (the arm chord's absolute
+//! pitch minus the boom's). Swing is the encoder's multi-turn angle, unwrapped
+//! ([`drivers::encoder::SwingUnwrapper`]).
+//!
+//! # The derivative filter
+//! Each sensor channel keeps its last samples with their timestamps (kernel receive time when
+//! the transport has one and `sensors.use_kernel_timestamps`, else the host time at
+//! `handle_can`; minus the inclinometer's reported latency when `sensors.compensate_latency`).
+//! At a tick at time `t`, a **quadratic least-squares fit** `y(τ) = a + bτ + cτ²` over the samples
+//! in `[t − W, t]` (τ = sample time − t) gives `q = a`, `q̇ = b`, `q̈ = 2c`, all evaluated at the
+//! tick instant itself. `W` is `sensors.velocity_window_ms` for q and q̇ and
+//! `sensors.acceleration_window_ms` for q̈. Properties (tested in `tests`):
+//! - **exact, with no lag, for any trajectory up to a parabola** (constant acceleration): the
+//!   fit reproduces it whatever the sampling pattern, so there is no delay at DC for any of
+//!   the three outputs and jitter or missing frames do not bias it;
+//! - for faster motion it is an FIR filter; measured on unit sines sampled at 100 Hz with the
+//!   shipped windows (W = 100 ms for q and q̇, 200 ms for q̈; test
+//!   `derivative_filter_bandwidth_matches_the_module_docs`): the q̇ gain is 1.002 at 0.2 Hz,
+//!   1.009 at 0.5 Hz, 1.036 at 1 Hz and within 10 % up to 1.5 Hz (an end-point fit
+//!   extrapolates, so the gain rises above 1 rather than falling); the q̈ gain is 0.99 at
+//!   0.2 Hz, 0.94 at 0.5 Hz and 0.78 at 1 Hz; the error of q is 0.15 % of the amplitude at
+//!   1 Hz (the equivalent of a 0.2 ms delay). The excavator's motion and the paper's sine
+//!   excitation are at 0.05–0.5 Hz;
+//! - sensor noise of σ = 0.01° (the inclinometer's resolution) becomes a q̇ noise of
+//!   0.006 rad/s and a q̈ noise of 0.023 rad/s² (test `noise_attenuation_matches_the_module_docs`);
+//! - sensors sampled at different instants are aligned to the tick instant, so the arm angle
+//!   (a difference of two sensors) has no skew.
+//!
+//! An estimate is valid when its window holds at least `sensors.min_samples` samples and the
+//! newest is younger than the sensor's timeout.
+//!
+//! Frame-level plausibility (figure of merit, range, rate against the actuator's top speed,
+//! the encoder's status word) is checked here as samples arrive; a rejected sample is not
+//! stored and the verdict goes to the supervisor.
+#![allow(
+    clippy::neg_cmp_op_on_partial_ord,
+    reason = "`!(x <= limit)` is the NaN-safe form: NaN fails the check"
+)]
+
+use drivers::Inclinometer;
+use drivers::encoder::{SwingReading, SwingUnwrapper};
+use drivers::inclinometer::SlopeReading;
+use drivers::j1939::Param;
+
+use crate::config::{MachineConfig, SafetyConfig, SensorsConfig};
+use crate::safety::Fault;
+
+const DEG: f64 = core::f64::consts::PI / 180.0;
+const MS: u64 = 1_000_000;
+/// Samples kept per channel: 640 ms at 100 Hz, more than any window allowed (≤ 1 s needs
+/// ≤ 100 at 100 Hz; windows are capped by this count, oldest dropped first).
+const CAP: usize = 64;
+
+/// Samples of one channel, newest last.
+#[derive(Debug, Clone, Copy)]
+struct Ring {
+    t: [u64; CAP],
+    v: [f64; CAP],
+    next: usize,
+    len: usize,
+}
+
+impl Ring {
+    const fn new() -> Self {
+        Self {
+            t: [0; CAP],
+            v: [0.0; CAP],
+            next: 0,
+            len: 0,
+        }
+    }
+
+    fn push(&mut self, t: u64, v: f64) {
+        self.t[self.next] = t;
+        self.v[self.next] = v;
+        self.next = (self.next + 1) % CAP;
+        self.len = (self.len + 1).min(CAP);
+    }
+
+    fn newest(&self) -> Option<(u64, f64)> {
+        (self.len > 0).then(|| {
+            let i = (self.next + CAP - 1) % CAP;
+            (self.t[i], self.v[i])
+        })
+    }
+
+    /// Newest first.
+    fn iter(&self) -> impl Iterator<Item = (u64, f64)> + '_ {
+        (0..self.len).map(move |k| {
+            let i = (self.next + CAP - 1 - k) % CAP;
+            (self.t[i], self.v[i])
+        })
+    }
+
+    fn clear(&mut self) {
+        self.len = 0;
+    }
+}
+
+/// Result of a quadratic fit: value, first and second derivative at the evaluation time.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Fit {
+    /// y(t).
+    pub y: f64,
+    /// ẏ(t), per s.
+    pub yd: f64,
+    /// ÿ(t), per s².
+    pub ydd: f64,
+    /// Samples used.
+    pub n: u32,
+}
+
+/// Least-squares quadratic through `(t_i, y_i)` with `t_i >= t_eval − window_ns`, evaluated
+/// at `t_eval`. `None` with fewer than `min_samples` samples or a degenerate time spread.
+fn fit_quadratic(r: &Ring, t_eval: u64, window_ns: u64, min_samples: u32) -> Option<Fit> {
+    let (_, y0) = r.newest()?;
+    let w = window_ns as f64 * 1e-9;
+    let t_min = t_eval.saturating_sub(window_ns);
+    // Normalised time s = τ / W ∈ [−1, ~0]; y relative to the newest sample (multi-turn swing).
+    let (mut s0, mut s1, mut s2, mut s3, mut s4) = (0.0f64, 0.0, 0.0, 0.0, 0.0);
+    let (mut t0, mut t1, mut t2) = (0.0f64, 0.0, 0.0);
+    let mut n = 0u32;
+    for (t, y) in r.iter() {
+        if t < t_min {
+            break;
+        }
+        let s = (t as f64 - t_eval as f64) * 1e-9 / w;
+        let dy = y - y0;
+        let s_2 = s * s;
+        s0 += 1.0;
+        s1 += s;
+        s2 += s_2;
+        s3 += s_2 * s;
+        s4 += s_2 * s_2;
+        t0 += dy;
+        t1 += s * dy;
+        t2 += s_2 * dy;
+        n += 1;
+    }
+    if n < min_samples.max(3) {
+        return None;
+    }
+    // Cramer's rule on the symmetric 3×3 normal equations.
+    let det = s0 * (s2 * s4 - s3 * s3) - s1 * (s1 * s4 - s3 * s2) + s2 * (s1 * s3 - s2 * s2);
+    if !(det.abs() > 1e-12) {
+        return None;
+    }
+    let a = (t0 * (s2 * s4 - s3 * s3) - s1 * (t1 * s4 - s3 * t2) + s2 * (t1 * s3 - s2 * t2)) / det;
+    let b = (s0 * (t1 * s4 - t2 * s3) - t0 * (s1 * s4 - s3 * s2) + s2 * (s1 * t2 - t1 * s2)) / det;
+    let c = (s0 * (s2 * t2 - s3 * t1) - s1 * (s1 * t2 - s2 * t1) + t0 * (s1 * s3 - s2 * s2)) / det;
+    Some(Fit {
+        y: y0 + a,
+        yd: b / w,
+        ydd: 2.0 * c / (w * w),
+        n,
+    })
+}
+
+/// Why a sample was rejected.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SampleFault {
+    /// The supervisor check it breaks.
+    pub fault: Fault,
+    /// The offending value (deg, or deg/s for rates, or the raw code).
+    pub value: f64,
+    /// The threshold.
+    pub limit: f64,
+}
+
+/// One inclinometer channel.
+#[derive(Debug, Clone, Copy)]
+struct Slope {
+    ring: Ring,
+    offset_rad: f64,
+    range_rad: [f64; 2],
+    max_rate_rad_s: f64,
+    timeout_ns: u64,
+    roll_rad: Option<f64>,
+    faults: [Fault; 3],
+}
+
+/// The swing channel.
+#[derive(Debug, Clone, Copy)]
+struct Swing {
+    ring: Ring,
+    unwrap: SwingUnwrapper,
+    max_rate_rad_s: f64,
+    timeout_ns: u64,
+    speed_field_rad_s: f64,
+}
+
+/// The estimate at one tick.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Estimate {
+    /// Joint angles `[swing, boom, arm]` (rad).
+    pub q: [f64; 3],
+    /// Joint rates (rad/s).
+    pub qd: [f64; 3],
+    /// Joint accelerations (rad/s²).
+    pub qdd: [f64; 3],
+    /// Per joint: enough fresh samples for all three.
+    pub valid: [bool; 3],
+}
+
+impl Estimate {
+    /// `X = [q, q̇, q̈]` in the contract layout.
+    #[must_use]
+    pub fn x(&self) -> [f64; 9] {
+        let mut x = [0.0; 9];
+        x[..3].copy_from_slice(&self.q);
+        x[3..6].copy_from_slice(&self.qd);
+        x[6..].copy_from_slice(&self.qdd);
+        x
+    }
+
+    /// `true` when every joint is valid.
+    #[must_use]
+    pub fn all_valid(&self) -> bool {
+        self.valid.iter().all(|v| *v)
+    }
+}
+
+/// The estimator. Allocation-free; `Copy`-sized state only.
+#[derive(Debug, Clone)]
+pub struct Estimator {
+    boom: Slope,
+    arm: Slope,
+    swing: Swing,
+    v_window_ns: u64,
+    a_window_ns: u64,
+    min_samples: u32,
+    use_kernel_ts: bool,
+    compensate_latency: bool,
+    jump_noise_rad: f64,
+    rate_margin: f64,
+    engine_rpm: f64,
+    engine_t_ns: Option<u64>,
+}
+
+impl Estimator {
+    /// From the config.
+    #[must_use]
+    pub fn new(
+        s: &SensorsConfig,
+        m: &MachineConfig,
+        safety: &SafetyConfig,
+        bus: &drivers::BusConfig,
+    ) -> Self {
+        let vmax = m.max_speed_rad_s();
+        let slope = |offset_deg: f64, range: [f64; 2], vmax: f64, timeout_ms: u32, faults| Slope {
+            ring: Ring::new(),
+            offset_rad: offset_deg * DEG,
+            range_rad: range.map(|d| d * DEG),
+            max_rate_rad_s: vmax,
+            timeout_ns: u64::from(timeout_ms) * MS,
+            roll_rad: None,
+            faults,
+        };
+        Self {
+            boom: slope(
+                s.boom_mount_offset_deg,
+                safety.boom_pitch_range_deg,
+                vmax[1],
+                s.boom_timeout_ms,
+                [
+                    Fault::BoomSensorInvalid,
+                    Fault::BoomSensorRange,
+                    Fault::BoomSensorRate,
+                ],
+            ),
+            // The arm sensor's absolute pitch moves with boom and arm together.
+            arm: slope(
+                s.arm_mount_offset_deg,
+                safety.arm_pitch_range_deg,
+                vmax[1] + vmax[2],
+                s.arm_timeout_ms,
+                [
+                    Fault::ArmSensorInvalid,
+                    Fault::ArmSensorRange,
+                    Fault::ArmSensorRate,
+                ],
+            ),
+            swing: Swing {
+                ring: Ring::new(),
+                unwrap: SwingUnwrapper::new(bus.swing_encoder),
+                max_rate_rad_s: vmax[0],
+                timeout_ns: u64::from(s.swing_timeout_ms) * MS,
+                speed_field_rad_s: 0.0,
+            },
+            v_window_ns: u64::from(s.velocity_window_ms) * MS,
+            a_window_ns: u64::from(s.acceleration_window_ms) * MS,
+            min_samples: s.min_samples,
+            use_kernel_ts: s.use_kernel_timestamps,
+            compensate_latency: s.compensate_latency,
+            jump_noise_rad: safety.jump_noise_deg * DEG,
+            rate_margin: safety.rate_margin,
+            engine_rpm: f64::NAN,
+            engine_t_ns: None,
+        }
+    }
+
+    fn sample_time(&self, now_ns: u64, kernel_ts_ns: Option<u64>) -> u64 {
+        match kernel_ts_ns {
+            Some(k) if self.use_kernel_ts => k,
+            _ => now_ns,
+        }
+    }
+
+    fn rate_check(
+        &self,
+        ring: &Ring,
+        t: u64,
+        v: f64,
+        max_rate: f64,
+        fault: Fault,
+    ) -> Result<(), SampleFault> {
+        if let Some((tp, vp)) = ring.newest() {
+            let dt = t.saturating_sub(tp) as f64 * 1e-9;
+            let allowed = self.rate_margin * max_rate * dt + self.jump_noise_rad;
+            let jump = (v - vp).abs();
+            if !(jump <= allowed) {
+                return Err(SampleFault {
+                    fault,
+                    value: jump / DEG,
+                    limit: allowed / DEG,
+                });
+            }
+        }
+        Ok(())
+    }
+
+    /// An inclinometer frame, received at `now_ns` (kernel timestamp if any, same time scale).
+    ///
+    /// # Errors
+    /// The sample is rejected (not stored) with the check it breaks: figure of merit error or
+    /// not available, pitch outside the plausible range, or a jump faster than the joint can
+    /// move.
+    pub fn on_slope(
+        &mut self,
+        sensor: Inclinometer,
+        now_ns: u64,
+        kernel_ts_ns: Option<u64>,
+        r: &SlopeReading,
+    ) -> Result<(), SampleFault> {
+        let mut t = self.sample_time(now_ns, kernel_ts_ns);
+        if self.compensate_latency
+            && let Param::Valid(ms) = r.latency_ms
+        {
+            t = t.saturating_sub((ms * 1e6) as u64);
+        }
+        let ch = match sensor {
+            Inclinometer::Boom => &self.boom,
+            Inclinometer::Arm => &self.arm,
+        };
+        let [invalid, range, rate] = ch.faults;
+        let Some(p) = r.pitch.usable() else {
+            return Err(SampleFault {
+                fault: invalid,
+                value: f64::from(r.pitch.fom as u8),
+                limit: 1.0,
+            });
+        };
+        if !(ch.range_rad[0]..=ch.range_rad[1]).contains(&p) {
+            return Err(SampleFault {
+                fault: range,
+                value: p / DEG,
+                limit: if p < ch.range_rad[0] {
+                    ch.range_rad[0]
+                } else {
+                    ch.range_rad[1]
+                } / DEG,
+            });
+        }
+        self.rate_check(&ch.ring, t, p, ch.max_rate_rad_s, rate)?;
+        let roll = r.roll.usable();
+        let ch = match sensor {
+            Inclinometer::Boom => &mut self.boom,
+            Inclinometer::Arm => &mut self.arm,
+        };
+        ch.ring.push(t, p);
+        ch.roll_rad = roll;
+        Ok(())
+    }
+
+    /// A swing encoder frame.
+    ///
+    /// # Errors
+    /// Rejected (not stored): status word not OK, or a jump faster than the swing can turn.
+    pub fn on_swing(
+        &mut self,
+        now_ns: u64,
+        kernel_ts_ns: Option<u64>,
+        r: &SwingReading,
+    ) -> Result<(), SampleFault> {
+        let t = self.sample_time(now_ns, kernel_ts_ns);
+        if !r.is_ok() {
+            return Err(SampleFault {
+                fault: Fault::SwingSensorInvalid,
+                value: f64::from(r.raw.status.raw()),
+                limit: 0.0,
+            });
+        }
+        // Unwrap on a copy: a rejected sample must not move the turn count.
+        let mut unwrap = self.swing.unwrap;
+        let angle = unwrap.update(r.raw.position_counts);
+        self.rate_check(
+            &self.swing.ring,
+            t,
+            angle,
+            self.swing.max_rate_rad_s,
+            Fault::SwingSensorRate,
+        )?;
+        self.swing.unwrap = unwrap;
+        self.swing.ring.push(t, angle);
+        self.swing.speed_field_rad_s = r.speed_rad_s;
+        Ok(())
+    }
+
+    /// An EEC1 engine speed.
+    pub fn on_engine(&mut self, now_ns: u64, rpm: Param<f64>) {
+        if let Param::Valid(v) = rpm {
+            self.engine_rpm = v;
+            self.engine_t_ns = Some(now_ns);
+        }
+    }
+
+    /// Last reported engine speed (rpm), NaN before the first.
+    #[must_use]
+    pub const fn engine_rpm(&self) -> f64 {
+        self.engine_rpm
+    }
+
+    /// Time of the last valid EEC1.
+    #[must_use]
+    pub const fn engine_time_ns(&self) -> Option<u64> {
+        self.engine_t_ns
+    }
+
+    /// Time of the newest accepted sample of each sensor `[swing, boom, arm]`.
+    #[must_use]
+    pub fn last_sample_ns(&self) -> [Option<u64>; 3] {
+        [
+            self.swing.ring.newest().map(|s| s.0),
+            self.boom.ring.newest().map(|s| s.0),
+            self.arm.ring.newest().map(|s| s.0),
+        ]
+    }
+
+    /// Roll readings `(boom, arm)` of the inclinometers (rad) if both reported one.
+    #[must_use]
+    pub fn rolls(&self) -> Option<(f64, f64)> {
+        Some((self.boom.roll_rad?, self.arm.roll_rad?))
+    }
+
+    /// The swing encoder's own speed field (rad/s) of its newest frame.
+    #[must_use]
+    pub const fn swing_speed_field(&self) -> f64 {
+        self.swing.speed_field_rad_s
+    }
+
+    fn fresh(ring: &Ring, now_ns: u64, timeout_ns: u64) -> bool {
+        ring.newest()
+            .is_some_and(|(t, _)| now_ns.saturating_sub(t) <= timeout_ns)
+    }
+
+    fn channel(&self, ring: &Ring, now_ns: u64, timeout_ns: u64) -> Option<(Fit, Fit)> {
+        if !Self::fresh(ring, now_ns, timeout_ns) {
+            return None;
+        }
+        let v = fit_quadratic(ring, now_ns, self.v_window_ns, self.min_samples)?;
+        let a = fit_quadratic(ring, now_ns, self.a_window_ns, self.min_samples)?;
+        Some((v, a))
+    }
+
+    /// The estimate at `now_ns`. Invalid joints read NaN.
+    #[must_use]
+    pub fn estimate(&self, now_ns: u64) -> Estimate {
+        let nan = f64::NAN;
+        let mut e = Estimate {
+            q: [nan; 3],
+            qd: [nan; 3],
+            qdd: [nan; 3],
+            valid: [false; 3],
+        };
+        if let Some((v, a)) = self.channel(&self.swing.ring, now_ns, self.swing.timeout_ns) {
+            e.q[0] = v.y;
+            e.qd[0] = v.yd;
+            e.qdd[0] = a.ydd;
+            e.valid[0] = true;
+        }
+        let boom = self.channel(&self.boom.ring, now_ns, self.boom.timeout_ns);
+        let arm = self.channel(&self.arm.ring, now_ns, self.arm.timeout_ns);
+        if let Some((v, a)) = boom {
+            e.q[1] = v.y - self.boom.offset_rad;
+            e.qd[1] = v.yd;
+            e.qdd[1] = a.ydd;
+            e.valid[1] = true;
+            if let Some((va, aa)) = arm {
+                e.q[2] = (va.y - self.arm.offset_rad) - (v.y - self.boom.offset_rad);
+                e.qd[2] = va.yd - v.yd;
+                e.qdd[2] = aa.ydd - a.ydd;
+                e.valid[2] = true;
+            }
+        }
+        e
+    }
+
+    /// Forgets every sample (e.g. after bus-off, so nothing stale is fitted when frames return).
+    pub fn clear(&mut self) {
+        self.boom.ring.clear();
+        self.arm.ring.clear();
+        self.swing.ring.clear();
+        self.boom.roll_rad = None;
+        self.arm.roll_rad = None;
+    }
+}
+
+/// Longest model history the gateway keeps.
+pub const MAX_HISTORY: usize = 64;
+/// Width of one history cell: `[X(9), U(4)]`.
+pub const CELL: usize = 13;
+
+/// The h-step history of the model (docs/contracts.md): cell `k = 0..h-1` holds
+/// `[X_{t-h+1+k}, U_{t-h+k}]`, so the newest cell holds `X_t` with the input `U_{t-1}` applied
+/// before it. Stored contiguous, oldest first, f32, exactly as the controller reads it.
+#[derive(Debug, Clone)]
+pub struct History {
+    h: usize,
+    buf: [f32; MAX_HISTORY * CELL],
+    filled: usize,
+}
+
+impl History {
+    /// A history of `h` cells (1..=64; larger is clamped).
+    #[must_use]
+    pub fn new(h: usize) -> Self {
+        Self {
+            h: h.clamp(1, MAX_HISTORY),
+            buf: [0.0; MAX_HISTORY * CELL],
+            filled: 0,
+        }
+    }
+
+    /// Cells.
+    #[must_use]
+    pub const fn len(&self) -> usize {
+        self.h
+    }
+
+    /// `true` for a zero-length history (never: `new` clamps to 1).
+    #[must_use]
+    pub const fn is_empty(&self) -> bool {
+        self.h == 0
+    }
+
+    /// `true` once `h` cells have been pushed since the last clear.
+    #[must_use]
+    pub const fn is_full(&self) -> bool {
+        self.filled >= self.h
+    }
+
+    /// Appends the cell `[x_t, u_prev]`, dropping the oldest.
+    pub fn push(&mut self, x_t: &[f64; 9], u_prev: &[f64; 4]) {
+        let n = self.h * CELL;
+        self.buf.copy_within(CELL..n, 0);
+        let cell = &mut self.buf[n - CELL..n];
+        for (d, s) in cell.iter_mut().zip(x_t.iter().chain(u_prev.iter())) {
+            *d = *s as f32;
+        }
+        self.filled = (self.filled + 1).min(self.h);
+    }
+
+    /// The `h × 13` cells, oldest first.
+    #[must_use]
+    pub fn as_slice(&self) -> &[f32] {
+        &self.buf[..self.h * CELL]
+    }
+
+    /// Forgets everything (a gap in the data: the model must not see a spliced history).
+    pub fn clear(&mut self) {
+        self.filled = 0;
+        self.buf.fill(0.0);
+    }
+}
+
+#[cfg(test)]
+mod tests;

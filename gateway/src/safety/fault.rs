@@ -1,0 +1,203 @@
+//! [`Fault`]: every check of the supervisor, one bit each in [`FaultSet`].
+
+/// One supervisor check. The discriminant is the bit in [`FaultSet`] and in telemetry.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+#[repr(u8)]
+pub enum Fault {
+    /// No valid boom inclinometer frame within `sensors.boom_timeout_ms`.
+    BoomSensorTimeout = 0,
+    /// No valid arm inclinometer frame within `sensors.arm_timeout_ms`.
+    ArmSensorTimeout = 1,
+    /// No valid swing encoder frame within `sensors.swing_timeout_ms`.
+    SwingSensorTimeout = 2,
+    /// No EEC1 within `sensors.engine_timeout_ms`.
+    EngineTimeout = 3,
+    /// No valve estimated flow within `sensors.valve_feedback_timeout_ms`.
+    ValveFeedbackTimeout = 4,
+    /// Boom inclinometer: figure of merit error / not available, or pitch not available.
+    BoomSensorInvalid = 5,
+    /// Arm inclinometer: figure of merit error / not available, or pitch not available.
+    ArmSensorInvalid = 6,
+    /// Swing encoder status word not OK.
+    SwingSensorInvalid = 7,
+    /// Boom pitch outside `safety.boom_pitch_range_deg`.
+    BoomSensorRange = 8,
+    /// Arm pitch outside `safety.arm_pitch_range_deg`.
+    ArmSensorRange = 9,
+    /// Boom pitch jumped faster than the boom can move.
+    BoomSensorRate = 10,
+    /// Arm pitch jumped faster than boom and arm together can move.
+    ArmSensorRate = 11,
+    /// Swing position jumped faster than the swing can turn.
+    SwingSensorRate = 12,
+    /// Boom and arm inclinometers disagree on roll (inter-sensor consistency).
+    RollMismatch = 13,
+    /// The swing encoder's speed field disagrees with its position's derivative.
+    SwingSpeedMismatch = 14,
+    /// A joint did not move although its valve was held open (stuck sensor, jammed spool).
+    NoResponse = 15,
+    /// The valve driver reports an error state or a state contradicting the command.
+    ValveMismatch = 16,
+    /// A joint outside `[machine]` limits.
+    JointLimit = 17,
+    /// The grapple outside `[workspace]` (volume, ground plane, cab keep-out).
+    Workspace = 18,
+    /// The command in the valve frames would be older than `safety.command_max_age_ms`.
+    CommandStale = 19,
+    /// `safety.max_overruns` late ticks within `safety.overrun_window_ticks`.
+    LoopOverrun = 20,
+    /// `safety.max_controller_failures` failed controller steps in a row.
+    ControllerFault = 21,
+    /// Link heartbeat silent beyond `safety.link_timeout_ms` while moving under it.
+    LinkLoss = 22,
+    /// Too many forged / replayed / stale / malformed datagrams.
+    LinkRejects = 23,
+    /// The CAN controller went bus-off.
+    BusOff = 24,
+    /// Reset-to-start did not reach the start pose in `safety.reset.timeout_s`.
+    ResetTimeout = 25,
+    /// The operator's stop request (latched like a fault: moving again needs a reset).
+    OperatorStop = 26,
+}
+
+impl Fault {
+    /// Every fault, in bit order.
+    pub const ALL: [Fault; 27] = [
+        Self::BoomSensorTimeout,
+        Self::ArmSensorTimeout,
+        Self::SwingSensorTimeout,
+        Self::EngineTimeout,
+        Self::ValveFeedbackTimeout,
+        Self::BoomSensorInvalid,
+        Self::ArmSensorInvalid,
+        Self::SwingSensorInvalid,
+        Self::BoomSensorRange,
+        Self::ArmSensorRange,
+        Self::BoomSensorRate,
+        Self::ArmSensorRate,
+        Self::SwingSensorRate,
+        Self::RollMismatch,
+        Self::SwingSpeedMismatch,
+        Self::NoResponse,
+        Self::ValveMismatch,
+        Self::JointLimit,
+        Self::Workspace,
+        Self::CommandStale,
+        Self::LoopOverrun,
+        Self::ControllerFault,
+        Self::LinkLoss,
+        Self::LinkRejects,
+        Self::BusOff,
+        Self::ResetTimeout,
+        Self::OperatorStop,
+    ];
+
+    /// Its bit in [`FaultSet::bits`].
+    #[must_use]
+    pub const fn bit(self) -> u32 {
+        1 << (self as u8)
+    }
+
+    /// snake_case name, as logged.
+    #[must_use]
+    pub const fn name(self) -> &'static str {
+        match self {
+            Self::BoomSensorTimeout => "boom_sensor_timeout",
+            Self::ArmSensorTimeout => "arm_sensor_timeout",
+            Self::SwingSensorTimeout => "swing_sensor_timeout",
+            Self::EngineTimeout => "engine_timeout",
+            Self::ValveFeedbackTimeout => "valve_feedback_timeout",
+            Self::BoomSensorInvalid => "boom_sensor_invalid",
+            Self::ArmSensorInvalid => "arm_sensor_invalid",
+            Self::SwingSensorInvalid => "swing_sensor_invalid",
+            Self::BoomSensorRange => "boom_sensor_range",
+            Self::ArmSensorRange => "arm_sensor_range",
+            Self::BoomSensorRate => "boom_sensor_rate",
+            Self::ArmSensorRate => "arm_sensor_rate",
+            Self::SwingSensorRate => "swing_sensor_rate",
+            Self::RollMismatch => "roll_mismatch",
+            Self::SwingSpeedMismatch => "swing_speed_mismatch",
+            Self::NoResponse => "no_response",
+            Self::ValveMismatch => "valve_mismatch",
+            Self::JointLimit => "joint_limit",
+            Self::Workspace => "workspace",
+            Self::CommandStale => "command_stale",
+            Self::LoopOverrun => "loop_overrun",
+            Self::ControllerFault => "controller_fault",
+            Self::LinkLoss => "link_loss",
+            Self::LinkRejects => "link_rejects",
+            Self::BusOff => "bus_off",
+            Self::ResetTimeout => "reset_timeout",
+            Self::OperatorStop => "operator_stop",
+        }
+    }
+}
+
+impl core::fmt::Display for Fault {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+/// A set of faults.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default)]
+pub struct FaultSet(u32);
+
+impl FaultSet {
+    /// No fault.
+    pub const EMPTY: Self = Self(0);
+
+    /// The raw bits.
+    #[must_use]
+    pub const fn bits(self) -> u32 {
+        self.0
+    }
+
+    /// `true` if none.
+    #[must_use]
+    pub const fn is_empty(self) -> bool {
+        self.0 == 0
+    }
+
+    /// `true` if `f` is in the set.
+    #[must_use]
+    pub const fn contains(self, f: Fault) -> bool {
+        self.0 & f.bit() != 0
+    }
+
+    /// Adds `f`.
+    pub fn insert(&mut self, f: Fault) {
+        self.0 |= f.bit();
+    }
+
+    /// Removes everything.
+    pub fn clear(&mut self) {
+        self.0 = 0;
+    }
+
+    /// The faults in bit order.
+    pub fn iter(self) -> impl Iterator<Item = Fault> {
+        Fault::ALL.into_iter().filter(move |f| self.contains(*f))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn bits_are_distinct_and_in_order() {
+        for (i, f) in Fault::ALL.iter().enumerate() {
+            assert_eq!(*f as usize, i);
+            assert_eq!(f.bit(), 1 << i);
+        }
+        let mut s = FaultSet::EMPTY;
+        s.insert(Fault::BusOff);
+        s.insert(Fault::BoomSensorTimeout);
+        assert_eq!(
+            s.iter().collect::<Vec<_>>(),
+            [Fault::BoomSensorTimeout, Fault::BusOff]
+        );
+        assert_eq!(s.bits(), 1 | 1 << 24);
+    }
+}
