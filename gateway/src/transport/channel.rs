@@ -6,7 +6,10 @@
 //! which the peer sent it, in the role a kernel receive timestamp plays on SocketCAN, so the
 //! same latency measurement works on both.
 
-use std::time::{SystemTime, UNIX_EPOCH};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use drivers::CanFrame;
 use tokio::sync::mpsc;
@@ -84,4 +87,72 @@ impl ChannelPeer {
     pub fn blocking_recv(&mut self) -> Option<(CanFrame, u64)> {
         self.rx.blocking_recv()
     }
+}
+
+/// What [`spawn_simulated_machine`]'s thread saw, returned when it stops.
+#[derive(Debug, Clone, Default)]
+pub struct PeerLog {
+    /// Frames received from the gateway, with the machine's time (ns since start) at receipt.
+    pub received: Vec<(u64, CanFrame)>,
+    /// Frames the machine sent.
+    pub sent: u64,
+    /// Frames the gateway's queue would not take.
+    pub send_dropped: u64,
+}
+
+/// The simulated machine (`plant::SimulatedMachine`) in real time on its own thread, behind
+/// `peer`: every `step` it advances the physics to the wall clock, sends the frames its
+/// devices emit, and applies the frames the gateway sent. Runs until `stop` is set. With
+/// `record`, every received frame is kept (tests); otherwise only counted.
+///
+/// # Errors
+/// The machine could not be built from `tables`, or the thread not started.
+pub fn spawn_simulated_machine(
+    tables: &plant::MachineTables,
+    mut peer: ChannelPeer,
+    stop: Arc<AtomicBool>,
+    step: Duration,
+    record: bool,
+) -> Result<JoinHandle<PeerLog>, crate::GatewayError> {
+    let mut m = plant::SimulatedMachine::new(tables)
+        .map_err(|e| crate::GatewayError::Plant(e.to_string()))?;
+    std::thread::Builder::new()
+        .name("sim-machine".into())
+        .spawn(move || {
+            let start = Instant::now();
+            let mut log = PeerLog::default();
+            if record {
+                log.received.reserve(1 << 16);
+            }
+            let mut next = start;
+            while !stop.load(Ordering::Relaxed) {
+                let now = start.elapsed().as_nanos() as u64;
+                m.advance_to(now, &mut |f| {
+                    if peer.send(&f) {
+                        log.sent += 1;
+                    } else {
+                        log.send_dropped += 1;
+                    }
+                });
+                while let Some((f, _)) = peer.try_recv() {
+                    m.handle_frame(now, &f);
+                    if record {
+                        log.received.push((now, f));
+                    }
+                }
+                next += step;
+                std::thread::sleep(next.saturating_duration_since(Instant::now()));
+            }
+            // Collect what the gateway sent while stopping (its safe state).
+            std::thread::sleep(Duration::from_millis(20));
+            let now = start.elapsed().as_nanos() as u64;
+            while let Some((f, _)) = peer.try_recv() {
+                m.handle_frame(now, &f);
+                if record {
+                    log.received.push((now, f));
+                }
+            }
+            log
+        })
+        .map_err(crate::GatewayError::Io)
 }

@@ -1,0 +1,562 @@
+//! What the CLI's subcommands do; `main.rs` only parses arguments and calls these.
+//!
+//! - [`run`]: the real-time gateway (`gateway run --config FILE`).
+//! - [`check_config`]: load and validate a config, print what it sets up.
+//! - [`keygen`]: a new pre-shared key file with owner-only permissions.
+//! - [`remote`]: the remote station's client.
+//! - [`counters_table`]: the counters summary printed at exit.
+
+use std::collections::BTreeMap;
+use std::io::Write as _;
+use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::AtomicBool;
+use std::time::Duration;
+
+use drivers::link::{LinkMessage, ModeRequest};
+
+use crate::GatewayError;
+use crate::clock::Clock;
+use crate::config::{GatewayConfig, TransportKind};
+use crate::control::ControlLaw;
+use crate::core::{Counters, Gateway, GatewayOptions};
+use crate::link::LinkEndpoint;
+use crate::logging::{self, LogOptions, LogSummary, LogWriter};
+use crate::outputs::Outputs;
+use crate::remote::{self, Station};
+use crate::rt::{self, RtIo, RtStats};
+use crate::transport::{CanPort, Transport, TransportCounters, channel};
+
+/// `gateway run` options beyond the config file.
+#[derive(Debug, Clone, Default)]
+pub struct RunOptions {
+    /// Raise the loop thread to `SCHED_FIFO` at this priority (1..=99).
+    pub rt_priority: Option<i32>,
+    /// `mlockall` the process.
+    pub lock_memory: bool,
+    /// Stop after this long (default: at SIGINT/SIGTERM).
+    pub duration: Option<Duration>,
+}
+
+/// What a `run` did.
+#[derive(Debug, Clone)]
+pub struct RunReport {
+    /// The core's counters.
+    pub counters: Counters,
+    /// The shell's measurements.
+    pub stats: RtStats,
+    /// The CAN transport's counters.
+    pub transport: TransportCounters,
+    /// The link endpoint's counters.
+    pub link: Option<crate::link::EndpointCounters>,
+    /// The log, if one was written.
+    pub log: Option<LogSummary>,
+    /// Why the loop ended.
+    pub exit: rt::Exit,
+}
+
+/// The `build`, `config` and `run` metadata of a log.
+#[must_use]
+pub fn start_metadata(
+    cfg: &GatewayConfig,
+    command: &str,
+) -> Vec<(String, BTreeMap<String, String>)> {
+    let mut run = BTreeMap::new();
+    run.insert("command".into(), command.into());
+    run.insert("start_unix_ns".into(), remote::unix_now_ns().to_string());
+    run.insert("transport".into(), format!("{:?}", cfg.transport.kind));
+    run.insert("interface".into(), cfg.transport.interface.clone());
+    run.insert("period_ms".into(), cfg.machine.period_ms.to_string());
+    vec![
+        logging::build_metadata(),
+        logging::config_metadata(&cfg.source.merged_text, cfg.source.path.as_deref()),
+        ("run".into(), run),
+    ]
+}
+
+/// The `summary` metadata written at a clean exit.
+#[must_use]
+pub fn summary_metadata(
+    c: &Counters,
+    stats: Option<&RtStats>,
+) -> (String, BTreeMap<String, String>) {
+    let mut m = BTreeMap::new();
+    for (k, v) in counter_rows(c) {
+        m.insert(k.to_string(), v.to_string());
+    }
+    if let Some(s) = stats {
+        m.insert(
+            "jitter_us_p99".into(),
+            format!("{:.0}", s.jitter.percentile_us(0.99)),
+        );
+        m.insert(
+            "tick_to_tx_us_p99".into(),
+            format!("{:.0}", s.tick_to_tx.percentile_us(0.99)),
+        );
+        m.insert("missed_ticks".into(), s.missed_ticks.to_string());
+    }
+    m.insert("end_unix_ns".into(), remote::unix_now_ns().to_string());
+    ("summary".into(), m)
+}
+
+fn counter_rows(c: &Counters) -> Vec<(&'static str, u64)> {
+    vec![
+        ("ticks", c.ticks),
+        ("overruns", c.overruns),
+        ("can_rx", c.can_rx),
+        ("can_rx_foreign", c.can_rx_foreign),
+        ("can_rx_malformed", c.can_rx_malformed),
+        ("can_rx_rejected", c.can_rx_rejected),
+        ("can_rx_own_address", c.can_rx_own_address),
+        ("can_tx", c.can_tx),
+        ("link_accepted", c.link_accepted),
+        ("link_dropped_tag", c.link_dropped[0]),
+        ("link_dropped_replayed", c.link_dropped[1]),
+        ("link_dropped_stale", c.link_dropped[2]),
+        ("link_dropped_malformed", c.link_dropped[3]),
+        ("link_dropped_disabled", c.link_dropped[4]),
+        ("telemetry_sent", c.telemetry_sent),
+        ("controller_steps", c.controller_steps),
+        ("controller_failures", c.controller_failures),
+        ("trips", c.trips),
+        ("bus_events", c.bus_events),
+        ("tick_compute_us_max", c.tick_compute_ns_max / 1000),
+    ]
+}
+
+/// The counters summary printed at exit, one `name value` per line.
+#[must_use]
+pub fn counters_table(r: &RunReport) -> String {
+    let mut s = String::new();
+    let mut row = |k: &str, v: String| s.push_str(&format!("  {k:<28} {v}\n"));
+    for (k, v) in counter_rows(&r.counters) {
+        row(k, v.to_string());
+    }
+    let t = &r.transport;
+    row("bus_rx_frames", t.rx_frames.to_string());
+    row("bus_rx_error_frames", t.rx_error_frames.to_string());
+    row("bus_rx_unsupported", t.rx_unsupported.to_string());
+    row("bus_rx_errors", t.rx_errors.to_string());
+    row("bus_tx_frames", t.tx_frames.to_string());
+    row("bus_tx_dropped", t.tx_dropped.to_string());
+    row("bus_tx_errors", t.tx_errors.to_string());
+    if let Some(l) = &r.link {
+        row("link_rx_datagrams", l.rx_datagrams.to_string());
+        row("link_rx_oversize", l.rx_oversize.to_string());
+        row("link_tx_datagrams", l.tx_datagrams.to_string());
+        row("link_tx_dropped", l.tx_dropped.to_string());
+    }
+    let st = &r.stats;
+    row("missed_ticks", st.missed_ticks.to_string());
+    row(
+        "tick_jitter_us p50/p99/max",
+        format!(
+            "{:.0} / {:.0} / {:.0}",
+            st.jitter.percentile_us(0.5),
+            st.jitter.percentile_us(0.99),
+            st.jitter.max_us()
+        ),
+    );
+    row(
+        "tick_to_tx_us p50/p99/max",
+        format!(
+            "{:.0} / {:.0} / {:.0}",
+            st.tick_to_tx.percentile_us(0.5),
+            st.tick_to_tx.percentile_us(0.99),
+            st.tick_to_tx.max_us()
+        ),
+    );
+    row("log_dropped", st.log_dropped.to_string());
+    row("safe_state_frames_at_exit", st.shutdown_frames.to_string());
+    if let Some(l) = &r.log {
+        row("log_file", l.path.display().to_string());
+        row("log_messages", l.total_messages().to_string());
+        row("log_bytes", l.bytes.to_string());
+        if let Some(e) = &l.error {
+            row("log_error", e.clone());
+        }
+    }
+    s
+}
+
+/// The machine tables for the simulated machine of an in-process `run`, at the configured
+/// start pose.
+///
+/// # Errors
+/// [`GatewayError::Plant`] when the config has no `[plant]`.
+pub fn sim_tables(cfg: &GatewayConfig) -> Result<plant::MachineTables, GatewayError> {
+    let mut p = cfg.plant.clone().ok_or_else(|| {
+        GatewayError::Plant(
+            "transport.kind = \"in_process\" needs a [plant] table for the simulated machine"
+                .into(),
+        )
+    })?;
+    p.initial.swing_deg = cfg.machine.start_pose_deg[0];
+    p.initial.boom_deg = cfg.machine.start_pose_deg[1];
+    p.initial.arm_deg = cfg.machine.start_pose_deg[2];
+    Ok(plant::MachineTables {
+        plant: p,
+        kinematics: cfg.kinematics.clone(),
+        bus: cfg.bus,
+    })
+}
+
+/// `gateway run`: the real-time gateway until SIGINT/SIGTERM (or `opts.duration`). The loop
+/// runs on a thread of its own (the one that gets the real-time priority); the MCAP writer and
+/// the netlink watcher stay at normal priority.
+///
+/// # Errors
+/// Config, key file, transport, link socket, log file, or a refused real-time request.
+pub fn run(
+    cfg: &GatewayConfig,
+    law: ControlLaw,
+    opts: &RunOptions,
+) -> Result<RunReport, GatewayError> {
+    if opts.lock_memory {
+        rt::lock_memory().map_err(|m| GatewayError::Io(std::io::Error::other(m)))?;
+        tracing::info!("memory locked (mlockall)");
+    }
+    let key = if cfg.link.enabled {
+        Some(crate::link::load_key(
+            &cfg.resolve_path(&cfg.link.key_file),
+        )?)
+    } else {
+        None
+    };
+    let clock = Clock::monotonic();
+    let session = crate::link::random_session()?;
+    let gw = Gateway::new(
+        cfg,
+        law,
+        clock.clone(),
+        GatewayOptions {
+            link_key: key,
+            link_session: session,
+            ..GatewayOptions::default()
+        },
+    )?;
+    let writer = if cfg.logging.enabled {
+        let dir = cfg.resolve_path(&cfg.logging.dir);
+        let path = logging::log_path(&dir, "gateway");
+        let w = LogWriter::create(LogOptions {
+            path,
+            compression: cfg.logging.compression,
+            chunk_period_ms: cfg.logging.chunk_period_ms,
+            queue_records: cfg.logging.queue_records as usize,
+            bus_names: vec![cfg.transport.interface.clone()],
+            unix_offset_ns: clock.unix_ns(0),
+            metadata: start_metadata(cfg, "run"),
+        })?;
+        tracing::info!(path = %w.path().display(), "MCAP log");
+        Some(w)
+    } else {
+        None
+    };
+    let sink = writer.as_ref().map(LogWriter::sink);
+    let stop = Arc::new(AtomicBool::new(false));
+    let sim = if cfg.transport.kind == TransportKind::InProcess {
+        Some(sim_tables(cfg)?)
+    } else {
+        None
+    };
+    let cfg2 = cfg.clone();
+    let rt_priority = opts.rt_priority;
+    let duration = opts.duration;
+    let stop2 = stop.clone();
+    let loop_thread = std::thread::Builder::new()
+        .name("gw-loop".into())
+        .spawn(move || -> Result<(Gateway, RtStats, TransportCounters, Option<crate::link::EndpointCounters>, rt::Exit), GatewayError> {
+            let runtime = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
+            runtime.block_on(async move {
+                let mut gw = gw;
+                let (transport, peer) = match &sim {
+                    Some(tables) => {
+                        let (port, peer) = channel::pair(1024);
+                        let h = channel::spawn_simulated_machine(tables, peer, stop2.clone(), Duration::from_micros(500), false)?;
+                        (Transport::from_port(CanPort::Channel(port), &cfg2.transport.interface), Some(h))
+                    }
+                    None => (Transport::open(&cfg2.transport, gw.bus_map())?, None),
+                };
+                let link = if cfg2.link.enabled { Some(LinkEndpoint::bind(&cfg2.link)?) } else { None };
+                if let Some(p) = rt_priority {
+                    rt::set_realtime_priority(p).map_err(|m| GatewayError::Io(std::io::Error::other(m)))?;
+                    tracing::info!(priority = p, "loop thread at SCHED_FIFO");
+                }
+                let mut io = RtIo { transport, link, log: sink };
+                let mut out = Outputs::new(4096);
+                let mut stats = RtStats::default();
+                let signal = rt::shutdown_signal()?;
+                let shutdown = async move {
+                    match duration {
+                        Some(d) => tokio::select! {
+                            () = signal => {}
+                            () = tokio::time::sleep(d) => tracing::info!("run duration reached: stopping"),
+                        },
+                        None => signal.await,
+                    }
+                };
+                tracing::info!(transport = ?cfg2.transport.kind, interface = %cfg2.transport.interface, "gateway running");
+                let exit = rt::run(&mut gw, cfg2.period_ns(), &mut io, &mut out, &mut stats, shutdown).await?;
+                stop2.store(true, std::sync::atomic::Ordering::Relaxed);
+                if let Some(h) = peer {
+                    let _ = h.join();
+                }
+                let link_counters = io.link.as_ref().map(LinkEndpoint::counters);
+                Ok((gw, stats, io.transport.counters(), link_counters, exit))
+            })
+        })?;
+    let joined = loop_thread
+        .join()
+        .map_err(|_| GatewayError::Io(std::io::Error::other("the loop thread panicked")))?;
+    stop.store(true, std::sync::atomic::Ordering::Relaxed);
+    let (gw, stats, transport, link, exit) = match joined {
+        Ok(v) => v,
+        Err(e) => {
+            if let Some(w) = writer {
+                let _ = w.finish(Vec::new());
+            }
+            return Err(e);
+        }
+    };
+    let log = match writer {
+        Some(w) => Some(w.finish(vec![summary_metadata(gw.counters(), Some(&stats))])?),
+        None => None,
+    };
+    Ok(RunReport {
+        counters: *gw.counters(),
+        stats,
+        transport,
+        link,
+        log,
+        exit,
+    })
+}
+
+/// `gateway check-config`: a validated config's summary, or the error naming the field.
+///
+/// # Errors
+/// The [`GatewayError::Config`] that rejected it; an unreadable or world-readable key file.
+pub fn check_config(path: &Path) -> Result<String, GatewayError> {
+    let cfg = GatewayConfig::load(path)?;
+    let mut s = String::new();
+    s.push_str(&format!("{}: OK\n", path.display()));
+    s.push_str(&format!(
+        "  period          {} ms\n  transport       {:?} {}\n",
+        cfg.machine.period_ms, cfg.transport.kind, cfg.transport.interface
+    ));
+    if cfg.link.enabled {
+        let key = cfg.resolve_path(&cfg.link.key_file);
+        let state = match crate::link::load_key(&key) {
+            Ok(_) => "ok".to_string(),
+            Err(e) => format!("NOT USABLE: {e}"),
+        };
+        s.push_str(&format!(
+            "  link            {} ({:?}), key {} [{state}]\n",
+            cfg.link.listen,
+            cfg.link.suite,
+            key.display()
+        ));
+    } else {
+        s.push_str("  link            disabled\n");
+    }
+    s.push_str(&format!(
+        "  logging         {}\n",
+        if cfg.logging.enabled {
+            format!(
+                "{} ({:?}, chunk every {} ms)",
+                cfg.resolve_path(&cfg.logging.dir).display(),
+                cfg.logging.compression,
+                cfg.logging.chunk_period_ms
+            )
+        } else {
+            "disabled".into()
+        }
+    ));
+    s.push_str(&format!(
+        "  start pose      {:?} deg\n  plant           {}\n",
+        cfg.machine.start_pose_deg,
+        if cfg.plant.is_some() {
+            "present (simulation)"
+        } else {
+            "absent"
+        }
+    ));
+    Ok(s)
+}
+
+/// `gateway keygen FILE`.
+///
+/// # Errors
+/// As [`crate::link::keygen`].
+pub fn keygen(path: &Path) -> Result<(), GatewayError> {
+    crate::link::keygen(path)
+}
+
+/// What `gateway remote` does.
+#[derive(Debug, Clone)]
+pub enum RemoteCommand {
+    /// Send a joint goal (deg).
+    Goal {
+        /// `[swing, boom, arm]`, deg.
+        q_deg: [f64; 3],
+        /// Goal id.
+        id: u32,
+    },
+    /// Send a task file's waypoints.
+    Task {
+        /// The task TOML.
+        file: PathBuf,
+    },
+    /// Request a mode.
+    Mode(ModeRequest),
+    /// Send heartbeats until interrupted (or `count` of them).
+    Heartbeat {
+        /// Rate, Hz.
+        hz: f64,
+        /// Stop after this many.
+        count: Option<u64>,
+    },
+    /// Print telemetry until interrupted (or `count` datagrams).
+    Watch {
+        /// One JSON object per line instead of the terminal view.
+        json: bool,
+        /// Also send heartbeats at 10 Hz (on by default when `[link] peer` is absent: the
+        /// gateway then answers the last authenticated sender).
+        heartbeat: bool,
+        /// Stop after this many telemetry datagrams.
+        count: Option<u64>,
+    },
+}
+
+/// `gateway remote` options.
+#[derive(Debug, Clone)]
+pub struct RemoteOptions {
+    /// The gateway's address (default: `[link] listen`, loopback for an unspecified host).
+    pub gateway: Option<SocketAddr>,
+    /// The key file (default: `[link] key_file`).
+    pub key_file: Option<PathBuf>,
+}
+
+/// `gateway remote`.
+///
+/// # Errors
+/// Key file, sockets; for `watch` with `count`, no telemetry within 5 s.
+pub fn remote(
+    cfg: &GatewayConfig,
+    opts: &RemoteOptions,
+    cmd: &RemoteCommand,
+) -> Result<(), GatewayError> {
+    let key_path = opts
+        .key_file
+        .clone()
+        .unwrap_or_else(|| cfg.resolve_path(&cfg.link.key_file));
+    let key = crate::link::load_key(&key_path)?;
+    let gateway = remote::gateway_addr(&cfg.link, opts.gateway)?;
+    let runtime = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()?;
+    runtime.block_on(async {
+        let any: SocketAddr = if gateway.is_ipv4() { "0.0.0.0:0" } else { "[::]:0" }
+            .parse()
+            .unwrap_or_else(|_| unreachable!("literal address"));
+        match cmd {
+            RemoteCommand::Goal { q_deg, id } => {
+                let mut st = Station::new(&cfg.link, &key, gateway, any)?;
+                st.send(&LinkMessage::Goal(remote::joint_goal(*id, *q_deg))).await?;
+                println!("goal {id} [{:.2} {:.2} {:.2}] deg sent to {gateway}", q_deg[0], q_deg[1], q_deg[2]);
+            }
+            RemoteCommand::Task { file } => {
+                let task = crate::task::TaskFile::load(file)?;
+                let mut st = Station::new(&cfg.link, &key, gateway, any)?;
+                st.send(&LinkMessage::Goal(task.goal)).await?;
+                println!(
+                    "task {:?} ({} waypoints: {}) sent to {gateway}",
+                    task.name,
+                    task.waypoint_names.len(),
+                    task.waypoint_names.join(" → ")
+                );
+            }
+            RemoteCommand::Mode(m) => {
+                let mut st = Station::new(&cfg.link, &key, gateway, any)?;
+                st.send(&LinkMessage::Mode(*m)).await?;
+                println!("mode {m:?} requested from {gateway}");
+            }
+            RemoteCommand::Heartbeat { hz, count } => {
+                let mut st = Station::new(&cfg.link, &key, gateway, any)?;
+                let period = Duration::from_secs_f64(1.0 / hz.clamp(0.1, 1000.0));
+                let mut iv = tokio::time::interval(period);
+                let signal = rt::shutdown_signal()?;
+                tokio::pin!(signal);
+                let mut k = 0u64;
+                loop {
+                    tokio::select! {
+                        () = &mut signal => break,
+                        _ = iv.tick() => {
+                            st.send(&LinkMessage::Heartbeat { counter: k as u32 }).await?;
+                            k += 1;
+                            if count.is_some_and(|c| k >= c) { break; }
+                        }
+                    }
+                }
+                eprintln!("{k} heartbeats sent to {gateway}");
+            }
+            RemoteCommand::Watch { json, heartbeat, count } => {
+                let bind = match &cfg.link.peer {
+                    Some(p) => p.parse().map_err(|_| {
+                        GatewayError::Config(crate::error::ConfigError::Field {
+                            path: "link.peer".into(),
+                            value: p.clone(),
+                            rule: "must be host:port".into(),
+                        })
+                    })?,
+                    None => any,
+                };
+                let beat = *heartbeat || cfg.link.peer.is_none();
+                let mut st = Station::new(&cfg.link, &key, gateway, bind)?;
+                let signal = rt::shutdown_signal()?;
+                tokio::pin!(signal);
+                let mut iv = tokio::time::interval(Duration::from_millis(100));
+                let mut n = 0u64;
+                let mut k = 0u32;
+                let mut last_rx = tokio::time::Instant::now();
+                let stdout = std::io::stdout();
+                loop {
+                    tokio::select! {
+                        () = &mut signal => break,
+                        _ = iv.tick() => {
+                            if beat {
+                                st.send(&LinkMessage::Heartbeat { counter: k }).await?;
+                                k = k.wrapping_add(1);
+                            }
+                            if count.is_some() && last_rx.elapsed() > Duration::from_secs(5) {
+                                return Err(GatewayError::Io(std::io::Error::new(
+                                    std::io::ErrorKind::TimedOut,
+                                    format!("no telemetry from {gateway} for 5 s (is the gateway running, the key the same, [link] peer this host?)"),
+                                )));
+                            }
+                        }
+                        r = st.recv_telemetry(Duration::from_millis(200)) => {
+                            if let Some((t, p)) = r? {
+                                last_rx = tokio::time::Instant::now();
+                                let mut out = stdout.lock();
+                                if *json {
+                                    let _ = writeln!(out, "{}", remote::telemetry_json(&t, &p));
+                                } else {
+                                    let _ = writeln!(out, "{}", remote::format_telemetry(&t));
+                                }
+                                let _ = out.flush();
+                                n += 1;
+                                if count.is_some_and(|c| n >= c) { break; }
+                            }
+                        }
+                    }
+                }
+                if st.rejected > 0 {
+                    eprintln!("{} telemetry datagrams failed authentication or freshness", st.rejected);
+                }
+            }
+        }
+        Ok(())
+    })
+}
