@@ -2,8 +2,14 @@
 //! (candle-nn `LSTM` with gates `i, f, g, o` + three `Linear` layers), its normalisation, the
 //! training loss, one Adam step, and export in exactly the format [`crate::model`] loads.
 //!
-//! This is the base the training pipeline builds on (data from MCAP logs, the loop, evaluation
-//! are not here). Typical use:
+//! The training pipeline builds on it:
+//! - [`data`]: trajectories, windows, the split by trajectory, min-max normalisation, batches.
+//! - [`fit`]: the loop (seeded batches, Adam, validation, early stopping, checkpoints).
+//! - [`offline`]: [`offline::train_ssmp`], the SSMP model from trajectories to weights.
+//! - [`baseline`]: the rolled single-step MLP the paper compares against.
+//! - [`eval`]: per-joint ARMSE (eq. 13) of the SSMP runtime, the baseline, and offline + online.
+//!
+//! Typical use of the pieces here:
 //!
 //! ```no_run
 //! # fn main() -> Result<(), controller::Error> {
@@ -22,6 +28,12 @@
 //! t.save("ssmp.safetensors".as_ref(), "ssmp.json".as_ref())?;
 //! # let _ = loss; Ok(()) }
 //! ```
+
+pub mod baseline;
+pub mod data;
+pub mod eval;
+pub mod fit;
+pub mod offline;
 
 use std::path::Path;
 

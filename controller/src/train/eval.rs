@@ -1,0 +1,239 @@
+//! Prediction accuracy on held-out trajectories (paper §IV-A, §IV-B, eq. 13): per-joint ARMSE
+//! of the SSMP runtime, of the rolled single-step baseline, and of the hybrid offline + online
+//! model, which learns its residual tick by tick exactly as [`crate::nmpc::Nmpc`] does.
+//!
+//! At every window tick `t` of a trajectory the model predicts `y_{t+1..t+N}` from the history
+//! up to `t` and the inputs actually applied at `t .. t+N-1`; the per-joint RMSE of that
+//! horizon is averaged over all ticks (ARMSE).
+
+use crate::config::OnlineConfig;
+use crate::kernels::Isa;
+use crate::metrics::{Armse, rmse};
+use crate::model::{CELL_DIM, CELL_PAD, INPUT_DIM, JOINTS, Ssmp, SsmpWorkspace};
+use crate::online::OnlineModel;
+
+use super::baseline::StepMlp;
+use super::data::Trajectory;
+use crate::error::Error;
+
+/// ARMSE per joint and the per-tick RMSE series.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct JointArmse {
+    /// ARMSE of swing, boom, arm (rad).
+    pub armse: [f64; JOINTS],
+    /// `(t, RMSE per joint)` for every evaluated tick.
+    pub series: Vec<(usize, [f64; JOINTS])>,
+}
+
+impl JointArmse {
+    fn from_series(series: Vec<(usize, [f64; JOINTS])>) -> Self {
+        let mut a = [Armse::default(); JOINTS];
+        for (_, r) in &series {
+            for j in 0..JOINTS {
+                a[j].push(r[j]);
+            }
+        }
+        Self {
+            armse: a.map(|x| x.value().unwrap_or(f64::NAN)),
+            series,
+        }
+    }
+}
+
+/// Per-joint RMSE of a predicted horizon `pred` (`3N`, time-major) against the trajectory's
+/// angles at `t + 1 .. t + N`.
+#[must_use]
+pub fn horizon_rmse(traj: &Trajectory, t: usize, pred: &[f32], n: usize) -> [f64; JOINTS] {
+    let mut out = [0.0; JOINTS];
+    let mut y = vec![0.0f32; n];
+    let mut p = vec![0.0f32; n];
+    for j in 0..JOINTS {
+        for i in 0..n {
+            y[i] = traj.q(t + 1 + i)[j];
+            p[i] = pred[i * JOINTS + j];
+        }
+        out[j] = rmse(&y, &p, n);
+    }
+    out
+}
+
+/// Gathers the `h` physical cells ending at `t`.
+fn cells_at(traj: &Trajectory, t: usize, h: usize) -> &[[f32; CELL_DIM]] {
+    &traj.cells[t + 1 - h..=t]
+}
+
+/// The physical future inputs `U_t .. U_{t+N-1}` (`4N`).
+fn future_at(traj: &Trajectory, t: usize, n: usize, u: &mut [f32]) {
+    for i in 0..n {
+        u[i * INPUT_DIM..(i + 1) * INPUT_DIM].copy_from_slice(&traj.input(t + i));
+    }
+}
+
+/// Offline SSMP predictions (absolute angles, `3N`) at every window tick of `traj`; also
+/// returns the ticks.
+#[must_use]
+pub fn ssmp_predictions(model: &Ssmp, traj: &Trajectory) -> Vec<(usize, Vec<f32>)> {
+    let (h, n) = (model.history_len, model.horizon);
+    let mut ws = SsmpWorkspace::new(model);
+    let mut u = vec![0.0; INPUT_DIM * n];
+    let mut dq = vec![0.0; JOINTS * n];
+    traj.window_ticks(h, n)
+        .map(|t| {
+            future_at(traj, t, n, &mut u);
+            model.predict(cells_at(traj, t, h), &u, &mut ws, &mut dq);
+            let q0 = traj.q(t - 1);
+            let pred = (0..JOINTS * n).map(|i| dq[i] + q0[i % JOINTS]).collect();
+            (t, pred)
+        })
+        .collect()
+}
+
+/// ARMSE of the offline SSMP model on `traj`.
+#[must_use]
+pub fn ssmp_armse(model: &Ssmp, traj: &Trajectory) -> JointArmse {
+    let n = model.horizon;
+    JointArmse::from_series(
+        ssmp_predictions(model, traj)
+            .into_iter()
+            .map(|(t, p)| (t, horizon_rmse(traj, t, &p, n)))
+            .collect(),
+    )
+}
+
+/// Rolled baseline predictions over the ticks where the SSMP model `(h_model, n)` also
+/// predicts (so both are scored on the same ticks).
+///
+/// # Errors
+/// A candle error.
+pub fn baseline_predictions(
+    b: &StepMlp,
+    traj: &Trajectory,
+    h_model: usize,
+    n: usize,
+) -> Result<Vec<(usize, Vec<f32>)>, Error> {
+    let h = b.meta.history_len.max(h_model);
+    let ticks: Vec<usize> = traj.window_ticks(h, n).collect();
+    let mut out = Vec::with_capacity(ticks.len());
+    for chunk in ticks.chunks(2048) {
+        let p = b.predict_rolled(traj, chunk, n)?;
+        out.extend(chunk.iter().copied().zip(p));
+    }
+    Ok(out)
+}
+
+/// ARMSE of the rolled baseline on `traj` over the SSMP model's ticks.
+///
+/// # Errors
+/// A candle error.
+pub fn baseline_armse(
+    b: &StepMlp,
+    traj: &Trajectory,
+    h_model: usize,
+    n: usize,
+) -> Result<JointArmse, Error> {
+    Ok(JointArmse::from_series(
+        baseline_predictions(b, traj, h_model, n)?
+            .into_iter()
+            .map(|(t, p)| (t, horizon_rmse(traj, t, &p, n)))
+            .collect(),
+    ))
+}
+
+/// Offline against hybrid on one trajectory.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct HybridResult {
+    /// The offline model alone.
+    pub offline: JointArmse,
+    /// Offline + online model.
+    pub hybrid: JointArmse,
+    /// Online training calls that diverged (and reset H).
+    pub diverged: u32,
+}
+
+/// Runs the offline model and the hybrid `G + H` over `traj` as the NMPC would: H starts from
+/// its initial weights at the first tick (task start), and after each tick `t` the horizon of
+/// tick `t - N` is complete, becomes a residual sample (actual change minus the offline
+/// prediction, in normalised units) and H takes `loops_per_tick` SGD steps. The prediction at
+/// `t` uses H as trained up to tick `t - 1`.
+#[must_use]
+pub fn hybrid_armse(
+    model: &Ssmp,
+    online: &OnlineConfig,
+    traj: &Trajectory,
+    isa: Isa,
+) -> HybridResult {
+    let (h, n) = (model.history_len, model.horizon);
+    let n3 = JOINTS * n;
+    let mut h_model = OnlineModel::new(INPUT_DIM * n, CELL_DIM * h, n3, online, isa);
+    h_model.reset();
+    let mut ws = SsmpWorkspace::new(model);
+    let mut tape = h_model.tape();
+    let mut ch = vec![0.0f32; h_model.hidden_len()];
+    let mut u = vec![0.0f32; INPUT_DIM * n];
+    let mut dq = vec![0.0f32; n3];
+    let inp = h_model.input_len();
+    let up = h_model.history_offset();
+    let mut cell = [0.0f32; CELL_PAD];
+    // Per tick: H's input x(t) and G's normalised output, kept until the horizon is known.
+    let ticks: Vec<usize> = traj.window_ticks(h, n).collect();
+    let mut xs: Vec<Vec<f32>> = Vec::with_capacity(ticks.len());
+    let mut zg: Vec<Vec<f32>> = Vec::with_capacity(ticks.len());
+    let mut off = Vec::with_capacity(ticks.len());
+    let mut hyb = Vec::with_capacity(ticks.len());
+    let mut target = vec![0.0f32; model.op];
+    let mut actual = vec![0.0f32; n3];
+    let mut diverged = 0;
+    for (k, &t) in ticks.iter().enumerate() {
+        // Offline prediction and H's input at t.
+        future_at(traj, t, n, &mut u);
+        model.predict(cells_at(traj, t, h), &u, &mut ws, &mut dq);
+        let mut x = vec![0.0f32; inp];
+        x[..model.up].copy_from_slice(&ws.u_norm[..model.up]);
+        for (c, src) in cells_at(traj, t, h).iter().enumerate() {
+            model.normalize_cell(src, &mut cell);
+            x[up + c * CELL_DIM..up + (c + 1) * CELL_DIM].copy_from_slice(&cell[..CELL_DIM]);
+        }
+        zg.push(ws.tape.out[..n3].to_vec());
+        xs.push(x);
+        // The horizon of tick t - N is complete: its residual becomes a sample.
+        if k >= n && ticks[k - n] + n == t {
+            let s = ticks[k - n];
+            let q0 = traj.q(s - 1);
+            for i in 0..n {
+                let q = traj.q(s + 1 + i);
+                for j in 0..JOINTS {
+                    actual[i * JOINTS + j] = q[j] - q0[j];
+                }
+            }
+            model.normalize_output(&actual, &mut target);
+            for i in 0..n3 {
+                target[i] -= zg[k - n][i];
+            }
+            if target[..n3].iter().all(|v| v.is_finite()) {
+                h_model.push_sample(&xs[k - n], &target);
+            }
+        }
+        // Predictions at t: offline, and offline + H.
+        let q0 = traj.q(t - 1);
+        let p_off: Vec<f32> = (0..n3).map(|i| dq[i] + q0[i % JOINTS]).collect();
+        h_model.predict(&xs[k], &mut ch, &mut tape);
+        let mut z = zg[k].clone();
+        for i in 0..n3 {
+            z[i] += tape.out[i];
+        }
+        let mut dq_h = vec![0.0f32; n3];
+        model.denormalize_output(&z, &mut dq_h);
+        let p_hyb: Vec<f32> = (0..n3).map(|i| dq_h[i] + q0[i % JOINTS]).collect();
+        off.push((t, horizon_rmse(traj, t, &p_off, n)));
+        hyb.push((t, horizon_rmse(traj, t, &p_hyb, n)));
+        // After the command: the online update.
+        if h_model.train().outcome == crate::online::TrainOutcome::Diverged {
+            diverged += 1;
+        }
+    }
+    HybridResult {
+        offline: JointArmse::from_series(off),
+        hybrid: JointArmse::from_series(hyb),
+        diverged,
+    }
+}
