@@ -346,7 +346,7 @@ impl Collector {
     ) -> CollectCommand {
         let rpm_reset = self.machine.gear_rpm(self.reset_cfg.gear);
         if let Some(r) = self.returning.as_mut() {
-            let (u, x) = r.command(e, &self.soft);
+            let (u, x) = r.command(now_ns, e, &self.soft);
             return match r.status(now_ns, e, x) {
                 ResetStatus::Driving => CollectCommand::Returning { u, rpm: rpm_reset },
                 ResetStatus::TimedOut => CollectCommand::Failed(Trip::new(

@@ -191,6 +191,8 @@ pub struct Gateway {
     engine_req: Option<f64>,
     u_prev: [f64; 4],
     last_cmd: Option<(u64, [f64; 3], f64)>,
+    /// This tick's command is the held previous one.
+    held: bool,
     failures: u32,
     tsc1: RollingCounter,
     release_left: u32,
@@ -311,6 +313,7 @@ impl Gateway {
             engine_req: None,
             u_prev: [0.0, 0.0, 0.0, f64::NAN],
             last_cmd: None,
+            held: false,
             failures: 0,
             tsc1: RollingCounter::default(),
             release_left: 0,
@@ -957,6 +960,7 @@ impl Gateway {
         // Command freshness: hold the last good command while it is young enough.
         match self.last_cmd {
             Some((t, u, rpm)) if now_ns.saturating_sub(t) <= self.cmd_max_age_ns => {
+                self.held = true;
                 Some((u, rpm, CommandSource::Controller))
             }
             last => {
@@ -983,12 +987,12 @@ impl Gateway {
         let rpm = self.machine.gear_rpm(self.reset_cfg.gear);
         let r = self.reset.as_mut()?;
         let best = r.best_excess();
-        let (u, x) = r.command(&e, &limits);
+        let (u, x) = r.command(now_ns, &e, &limits);
         // The one geometric rule while resetting: the violation must not grow.
-        const GROW_RAD: f64 = 0.01;
-        const GROW_M: f64 = 0.02;
-        if x.joint_rad > best.joint_rad + GROW_RAD || x.workspace_m > best.workspace_m + GROW_M {
-            let (fault, v, l) = if x.joint_rad > best.joint_rad + GROW_RAD {
+        let grow_rad = self.reset_cfg.max_violation_growth_deg.to_radians();
+        let grow_m = self.reset_cfg.max_violation_growth_m;
+        if x.joint_rad > best.joint_rad + grow_rad || x.workspace_m > best.workspace_m + grow_m {
+            let (fault, v, l) = if x.joint_rad > best.joint_rad + grow_rad {
                 (Fault::JointLimit, x.joint_rad, best.joint_rad)
             } else {
                 (Fault::Workspace, x.workspace_m, best.workspace_m)
@@ -1155,8 +1159,12 @@ impl Gateway {
             self.task_update(now_ns, out);
         }
 
+        self.held = false;
         let moving = self.moving_command(now_ns, out);
-        let raw = moving.map_or([f64::NAN; 3], |m| m.0);
+        let raw = match moving {
+            Some((u, _, _)) if !self.held => u,
+            _ => [f64::NAN; 3],
+        };
         let (cmd, limited, source) = match (moving, self.mode) {
             (Some((u, rpm, src)), Mode::Run | Mode::Collect | Mode::ResetToStart) => {
                 let (f, limited) = self.filter.apply(u, self.u_sent);

@@ -4,6 +4,7 @@
 
 pub mod clock;
 pub mod collect;
+pub mod commands;
 pub mod config;
 pub mod control;
 pub mod core;
@@ -17,6 +18,7 @@ pub mod reference;
 pub mod remote;
 pub mod rt;
 pub mod safety;
+pub mod sim;
 pub mod task;
 pub mod transport;
 

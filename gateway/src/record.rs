@@ -87,7 +87,8 @@ pub struct CanRecord {
 pub enum CommandSource {
     /// Safe state / idle: nothing computed.
     Safe,
-    /// The run-mode control law.
+    /// The run-mode control law (also its last good command, held while fresh after a failed
+    /// step: then `u_raw` is NaN, nothing was computed).
     Controller,
     /// Collect mode, open-loop sines.
     CollectOpenLoop,

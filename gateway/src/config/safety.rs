@@ -30,6 +30,8 @@ pub struct ResetConfig {
     pub position_gain_per_s: f64,
     /// Speed loop gain: valve command per unit speed error (per deg/s).
     pub speed_gain: f64,
+    /// Speed loop integral gain: valve command per deg of integrated speed error.
+    pub speed_integral_gain: f64,
     /// Largest valve command reset-to-start uses.
     pub u_max: f64,
     /// Engine gear during reset-to-start.
@@ -42,6 +44,12 @@ pub struct ResetConfig {
     pub settle_ms: u32,
     /// Give up (latch `ResetTimeout`) if the start pose is not reached in this time (s).
     pub timeout_s: f64,
+    /// While outside the limits, the workspace excess may exceed its smallest value so far by
+    /// at most this (m) before the reset itself trips: room for a load sagging while the
+    /// pump pressure builds, not for driving deeper in.
+    pub max_violation_growth_m: f64,
+    /// The same for joint-limit excess (deg).
+    pub max_violation_growth_deg: f64,
 }
 
 /// `[safety]`.
@@ -246,6 +254,12 @@ impl SafetyConfig {
             50.0,
         )?;
         in_range("safety.reset.speed_gain", r.speed_gain, 0.0, 1.0)?;
+        in_range(
+            "safety.reset.speed_integral_gain",
+            r.speed_integral_gain,
+            0.0,
+            1.0,
+        )?;
         in_range("safety.reset.u_max", r.u_max, 0.05, 1.0)?;
         in_range("safety.reset.tolerance_deg", r.tolerance_deg, 0.01, 10.0)?;
         in_range(
@@ -255,6 +269,18 @@ impl SafetyConfig {
             10.0,
         )?;
         in_range_u("safety.reset.settle_ms", u64::from(r.settle_ms), 0, 10_000)?;
-        in_range("safety.reset.timeout_s", r.timeout_s, 1.0, 3600.0)
+        in_range("safety.reset.timeout_s", r.timeout_s, 1.0, 3600.0)?;
+        in_range(
+            "safety.reset.max_violation_growth_m",
+            r.max_violation_growth_m,
+            0.0,
+            1.0,
+        )?;
+        in_range(
+            "safety.reset.max_violation_growth_deg",
+            r.max_violation_growth_deg,
+            0.0,
+            10.0,
+        )
     }
 }

@@ -6,7 +6,11 @@
 //! # The controller
 //! Per joint, a position loop gives a speed reference
 //! `v_ref = clamp(k_p · (q_start − q), ±v_max)`, and a speed loop gives the valve command
-//! `u = s(v_ref) · dz + (1 − dz) · v_ref / v_full + k_v · (v_ref − q̇)`, limited to `±u_max`, where
+//! `u = d · [s(v_ref) · dz + (1 − dz) · v_ref / v_full + k_v · (v_ref − q̇) + k_i ∫(v_ref − q̇)]`,
+//! limited to `±u_max` (the integral clamped to `±u_max / 2`: it only has to carry the last
+//! bit of load and friction the feed-forward misses),
+//! where `d` is the joint's direction ([`crate::control::JOINT_DIRECTION`]: the arm folds in on
+//! a positive command),
 //! `dz` is the valve dead zone, `v_full` the joint's top speed and `s` a smooth sign of the
 //! position error (`tanh(e / (tolerance / 4))`): the dead-zone compensation is in full until the
 //! joint is well inside the tolerance, then fades out instead of chattering across the target.
@@ -23,6 +27,7 @@
 )]
 
 use crate::config::{MachineConfig, ResetConfig};
+use crate::control::JOINT_DIRECTION;
 use crate::estimator::Estimate;
 use crate::safety::limits::{Excess, Limits};
 
@@ -50,6 +55,9 @@ pub struct ResetToStart {
     dead_zone: [f64; 3],
     kp: f64,
     kv: f64,
+    ki: f64,
+    integral: [f64; 3],
+    last_ns: Option<u64>,
     u_max: f64,
     tol: f64,
     settle_speed: f64,
@@ -72,6 +80,9 @@ impl ResetToStart {
             dead_zone: m.valve_dead_zone,
             kp: r.position_gain_per_s,
             kv: r.speed_gain / DEG,
+            ki: r.speed_integral_gain / DEG,
+            integral: [0.0; 3],
+            last_ns: None,
             u_max: r.u_max,
             tol: r.tolerance_deg * DEG,
             settle_speed: r.settle_speed_deg_s * DEG,
@@ -95,33 +106,42 @@ impl ResetToStart {
         self.best
     }
 
-    /// The nominal command towards the start pose.
-    fn nominal(&self, e: &Estimate) -> [f64; 3] {
+    /// The nominal command towards the start pose at `now_ns`.
+    fn nominal(&mut self, now_ns: u64, e: &Estimate) -> [f64; 3] {
+        let dt = self
+            .last_ns
+            .map_or(0.0, |t| now_ns.saturating_sub(t) as f64 * 1e-9)
+            .min(0.1);
+        self.last_ns = Some(now_ns);
         let mut u = [0.0; 3];
         for j in 0..3 {
             let v_ref = (self.kp * (self.start[j] - e.q[j])).clamp(-self.v_max[j], self.v_max[j]);
             let s = ((self.start[j] - e.q[j]) / (0.25 * self.tol)).tanh();
             let ff = s * self.dead_zone[j] + (1.0 - self.dead_zone[j]) * v_ref / self.v_full[j];
-            let fb = self.kv * (v_ref - e.qd[j]);
-            u[j] = (ff + fb).clamp(-self.u_max, self.u_max);
+            let dv = v_ref - e.qd[j];
+            let lim = 0.5 * self.u_max;
+            self.integral[j] = (self.integral[j] + self.ki * dv * dt).clamp(-lim, lim);
+            let fb = self.kv * dv + self.integral[j];
+            u[j] = (JOINT_DIRECTION[j] * (ff + fb)).clamp(-self.u_max, self.u_max);
         }
         u
     }
 
     /// This tick's command for the estimate `e`, filtered so no motion increases the excess
     /// over `limits`; the excess of the current pose is returned too.
-    pub fn command(&mut self, e: &Estimate, limits: &Limits) -> ([f64; 3], Excess) {
+    pub fn command(&mut self, now_ns: u64, e: &Estimate, limits: &Limits) -> ([f64; 3], Excess) {
         let q = e.q;
         let now = limits.excess(q);
         self.best.joint_rad = self.best.joint_rad.min(now.joint_rad);
         self.best.workspace_m = self.best.workspace_m.min(now.workspace_m);
-        let mut u = self.nominal(e);
+        let mut u = self.nominal(now_ns, e);
         if now.is_zero() {
             return (u, now);
         }
+        // A command `u_j` moves joint j in the direction `sign(u_j) · JOINT_DIRECTION[j]`.
         let grows = |j: usize, dir: f64| {
             let mut p = q;
-            p[j] += dir * PROBE_RAD;
+            p[j] += dir * JOINT_DIRECTION[j] * PROBE_RAD;
             let x = limits.excess(p);
             x.joint_rad > now.joint_rad + 1e-12 || x.workspace_m > now.workspace_m + 1e-12
         };
@@ -145,7 +165,7 @@ impl ResetToStart {
                 }
             }
             if let Some((j, dir, _)) = best {
-                u[j] = dir * (self.dead_zone[j] + 0.1).min(self.u_max);
+                u[j] = dir * JOINT_DIRECTION[j] * (self.dead_zone[j] + 0.1).min(self.u_max);
             }
         }
         (u, now)
@@ -194,12 +214,15 @@ mod tests {
             max_speed_deg_s: [10.0, 5.0, 5.0],
             position_gain_per_s: 1.0,
             speed_gain: 0.01,
+            speed_integral_gain: 0.01,
             u_max: 0.5,
             gear: Gear::Low,
             tolerance_deg: 1.0,
-            settle_speed_deg_s: 0.5,
+            settle_speed_deg_s: 3.0,
             settle_ms: 200,
             timeout_s: 60.0,
+            max_violation_growth_m: 0.1,
+            max_violation_growth_deg: 1.0,
         }
     }
 
@@ -235,11 +258,11 @@ mod tests {
         }
     }
 
-    /// A kinematic plant: joint speed = (|u| − dz)/(1 − dz) · v_full, sign of u.
+    /// A kinematic plant: joint speed = (|u| − dz)/(1 − dz) · v_full, in the joint's direction.
     fn integrate(q: &mut [f64; 3], qd: &mut [f64; 3], u: [f64; 3], m: &MachineConfig, dt: f64) {
         for j in 0..3 {
             let a = ((u[j].abs() - m.valve_dead_zone[j]) / (1.0 - m.valve_dead_zone[j])).max(0.0);
-            qd[j] = u[j].signum() * a * m.max_speed_deg_s[j] * DEG;
+            qd[j] = JOINT_DIRECTION[j] * u[j].signum() * a * m.max_speed_deg_s[j] * DEG;
             q[j] += qd[j] * dt;
         }
     }
@@ -263,7 +286,7 @@ mod tests {
                 qdd: [0.0; 3],
                 valid: [true; 3],
             };
-            let (u, x) = r.command(&e, &l);
+            let (u, x) = r.command(t, &e, &l);
             assert!(
                 x.joint_rad <= prev.joint_rad + 1e-6 && x.workspace_m <= prev.workspace_m + 1e-6,
                 "{t}: {x:?} > {prev:?}"
