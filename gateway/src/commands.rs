@@ -37,6 +37,8 @@ pub struct RunOptions {
     pub lock_memory: bool,
     /// Stop after this long (default: at SIGINT/SIGTERM).
     pub duration: Option<Duration>,
+    /// Start `[task] file` at once (goal + run request), as the config says.
+    pub start_task: bool,
 }
 
 /// What a `run` did.
@@ -197,7 +199,7 @@ pub fn sim_tables(cfg: &GatewayConfig) -> Result<plant::MachineTables, GatewayEr
     p.initial.arm_deg = cfg.machine.start_pose_deg[2];
     Ok(plant::MachineTables {
         plant: p,
-        kinematics: cfg.kinematics.clone(),
+        kinematics: cfg.kinematics,
         bus: cfg.bus,
     })
 }
@@ -226,7 +228,7 @@ pub fn run(
     };
     let clock = Clock::monotonic();
     let session = crate::link::random_session()?;
-    let gw = Gateway::new(
+    let mut gw = Gateway::new(
         cfg,
         law,
         clock.clone(),
@@ -236,6 +238,16 @@ pub fn run(
             ..GatewayOptions::default()
         },
     )?;
+    if opts.start_task
+        && let Some(file) = &cfg.task.file
+    {
+        {
+            let task = crate::task::TaskFile::load(&cfg.resolve_path(file))?;
+            tracing::info!(task = %task.name, waypoints = task.waypoint_names.len(), "task from [task] file: starting it");
+            gw.set_goal(0, task.goal);
+            gw.request_mode(0, ModeRequest::Run);
+        }
+    }
     let writer = if cfg.logging.enabled {
         let dir = cfg.resolve_path(&cfg.logging.dir);
         let path = logging::log_path(&dir, "gateway");

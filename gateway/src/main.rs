@@ -1,5 +1,258 @@
-//! `gateway` command-line entry point.
+//! `gateway`: the command line. Parses arguments, loads the config, calls into the library
+//! (`gateway::commands`); nothing else lives here.
 
-fn main() -> anyhow::Result<()> {
-    anyhow::bail!("gateway: no subcommands yet (the demo lands with the gateway issue)")
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use anyhow::{Context, Result};
+use clap::{Parser, Subcommand};
+use gateway::commands::{self, RemoteCommand, RemoteOptions};
+use gateway::config::GatewayConfig;
+
+#[derive(Parser, Debug)]
+#[command(
+    version,
+    about = "HIL gateway for a retrofitted 22-t excavator: NMPC, safety supervisor, CAN, MCAP logs"
+)]
+struct Cli {
+    #[command(subcommand)]
+    cmd: Cmd,
+}
+
+#[derive(Subcommand, Debug)]
+enum Cmd {
+    /// Run the gateway in real time (SocketCAN, the CAN-over-UDP tunnel, or the simulated
+    /// machine in-process), until SIGINT/SIGTERM; then the safe state and a counters summary.
+    Run {
+        /// The machine / deployment TOML.
+        #[arg(long)]
+        config: PathBuf,
+        /// Run the loop thread at SCHED_FIFO with this priority (1..=99).
+        #[arg(long, value_name = "PRIO")]
+        rt_priority: Option<i32>,
+        /// Lock all memory (mlockall).
+        #[arg(long)]
+        lock_memory: bool,
+        /// Stop after this many seconds.
+        #[arg(long, value_name = "S")]
+        duration_s: Option<f64>,
+    },
+    /// The embedded default: the simulated excavator in-process, the scrap-handling task;
+    /// writes an MCAP log and a PNG plot, prints a summary.
+    Demo {
+        /// Print one JSON object as the last line.
+        #[arg(long)]
+        json: bool,
+        /// Config (default: the embedded configs/demo.toml).
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// Where the log and the plot go (default: `[logging] dir`).
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
+    /// Re-run the controller on a recorded log in simulated time; report how its commands
+    /// differ from the recorded ones.
+    Replay {
+        /// The MCAP log.
+        log: PathBuf,
+        /// Config to replay with (default: the one recorded in the log), e.g. a new controller.
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// Print the report as one JSON object.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Validate a config file and print what it sets up.
+    CheckConfig {
+        /// The config TOML.
+        file: PathBuf,
+    },
+    /// Write a new pre-shared link key (64 hex digits) with owner-only permissions.
+    Keygen {
+        /// The key file to create (must not exist).
+        file: PathBuf,
+    },
+    /// The remote station's client of the supervisory link.
+    Remote {
+        /// Config with the `[link]` table (address, key file, suite).
+        #[arg(long)]
+        config: PathBuf,
+        /// Gateway address (default: `[link] listen`, loopback for 0.0.0.0).
+        #[arg(long)]
+        gateway: Option<SocketAddr>,
+        /// Key file (default: `[link] key_file`).
+        #[arg(long)]
+        key: Option<PathBuf>,
+        #[command(subcommand)]
+        cmd: RemoteCmd,
+    },
+}
+
+#[derive(Subcommand, Debug)]
+enum RemoteCmd {
+    /// Send a joint goal, degrees `[swing, boom, arm]`.
+    Goal {
+        /// Swing, deg.
+        #[arg(allow_hyphen_values = true)]
+        swing: f64,
+        /// Boom, deg.
+        #[arg(allow_hyphen_values = true)]
+        boom: f64,
+        /// Arm, deg.
+        #[arg(allow_hyphen_values = true)]
+        arm: f64,
+        /// Goal id (echoed in telemetry).
+        #[arg(long, default_value_t = 100)]
+        id: u32,
+    },
+    /// Send the waypoints of a task file (`configs/tasks/*.toml`).
+    Task {
+        /// The task TOML.
+        file: PathBuf,
+    },
+    /// Request a mode: run, stop, reset, collect or idle.
+    Mode {
+        /// The mode.
+        #[arg(value_parser = gateway::remote::parse_mode)]
+        mode: drivers::link::ModeRequest,
+    },
+    /// Keep a heartbeat going (until Ctrl-C).
+    Heartbeat {
+        /// Rate, Hz.
+        #[arg(long, default_value_t = 10.0)]
+        hz: f64,
+        /// Stop after this many.
+        #[arg(long)]
+        count: Option<u64>,
+    },
+    /// Show telemetry live (until Ctrl-C).
+    Watch {
+        /// One JSON object per line.
+        #[arg(long)]
+        json: bool,
+        /// Also send heartbeats (always on when `[link] peer` is absent).
+        #[arg(long)]
+        heartbeat: bool,
+        /// Stop after this many telemetry datagrams.
+        #[arg(long)]
+        count: Option<u64>,
+    },
+}
+
+fn main() -> ExitCode {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    match run(Cli::parse()) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("gateway: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+fn load(path: &PathBuf) -> Result<GatewayConfig> {
+    GatewayConfig::load(path).with_context(|| format!("loading {}", path.display()))
+}
+
+fn run(cli: Cli) -> Result<()> {
+    match cli.cmd {
+        Cmd::Run {
+            config,
+            rt_priority,
+            lock_memory,
+            duration_s,
+        } => {
+            let cfg = load(&config)?;
+            let law = gateway::control::ControlLaw::from_config(&cfg)?;
+            let opts = commands::RunOptions {
+                rt_priority,
+                lock_memory,
+                duration: duration_s.map(std::time::Duration::from_secs_f64),
+                start_task: true,
+            };
+            let report = commands::run(&cfg, law, &opts)?;
+            println!(
+                "gateway stopped ({:?}); counters:\n{}",
+                report.exit,
+                commands::counters_table(&report)
+            );
+        }
+        Cmd::Demo { json, config, out } => {
+            let cfg = match &config {
+                Some(p) => load(p)?,
+                None => GatewayConfig::embedded_demo(&gateway::demo::configs_dir())?,
+            };
+            let out = out.unwrap_or_else(|| cfg.resolve_path(&cfg.logging.dir));
+            let r = gateway::demo::run(&cfg, &out)?;
+            print!("{}", gateway::demo::table(&r));
+            if json {
+                println!("{}", gateway::demo::json(&r));
+            }
+            if !r.task.completed {
+                anyhow::bail!("the demo task did not complete");
+            }
+        }
+        Cmd::Replay { log, config, json } => {
+            let cfg = match &config {
+                Some(p) => load(p)?,
+                None => gateway::replay::log_config(&log, &gateway::demo::configs_dir())?,
+            };
+            let (law, name, fallback) = gateway::demo::law_with_fallback(&cfg)?;
+            let r = gateway::replay::replay(&log, &cfg, law)?;
+            if json {
+                println!("{}", serde_json::to_string(&r)?);
+            } else {
+                print!("{}", gateway::replay::table(&r, name, fallback.as_deref()));
+            }
+        }
+        Cmd::CheckConfig { file } => print!("{}", commands::check_config(&file)?),
+        Cmd::Keygen { file } => {
+            commands::keygen(&file)?;
+            println!("wrote a new link key to {} (mode 0600)", file.display());
+        }
+        Cmd::Remote {
+            config,
+            gateway,
+            key,
+            cmd,
+        } => {
+            let cfg = load(&config)?;
+            let cmd = match cmd {
+                RemoteCmd::Goal {
+                    swing,
+                    boom,
+                    arm,
+                    id,
+                } => RemoteCommand::Goal {
+                    q_deg: [swing, boom, arm],
+                    id,
+                },
+                RemoteCmd::Task { file } => RemoteCommand::Task { file },
+                RemoteCmd::Mode { mode } => RemoteCommand::Mode(mode),
+                RemoteCmd::Heartbeat { hz, count } => RemoteCommand::Heartbeat { hz, count },
+                RemoteCmd::Watch {
+                    json,
+                    heartbeat,
+                    count,
+                } => RemoteCommand::Watch {
+                    json,
+                    heartbeat,
+                    count,
+                },
+            };
+            let opts = RemoteOptions {
+                gateway,
+                key_file: key,
+            };
+            commands::remote(&cfg, &opts, &cmd)?;
+        }
+    }
+    Ok(())
 }

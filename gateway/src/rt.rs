@@ -307,15 +307,15 @@ fn to_mono(unix_ns: u64, unix_at_zero: u64) -> u64 {
 fn drain(out: &mut Outputs, io: &mut RtIo, stats: &mut RtStats, now_ns: u64) {
     for f in &out.frames {
         if io.transport.send(&f.frame) {
-            if let Some(log) = &io.log {
-                if !log.log(&Record::CanTx(CanRecord {
+            if let Some(log) = &io.log
+                && !log.log(&Record::CanTx(CanRecord {
                     t_ns: now_ns,
                     kernel_ts_ns: None,
                     bus: f.bus,
                     frame: f.frame,
-                })) {
-                    stats.log_dropped += 1;
-                }
+                }))
+            {
+                stats.log_dropped += 1;
             }
         } else {
             stats.tx_dropped += 1;
@@ -470,10 +470,8 @@ pub async fn run(
                     None => std::future::pending().await,
                 }
             } => {
-                if accepted {
-                    if let Some(link) = io.link.as_mut() {
-                        link.accepted_last();
-                    }
+                if accepted && let Some(link) = io.link.as_mut() {
+                    link.accepted_last();
                 }
                 let now_ns = gw.clock().now_ns();
                 drain(out, io, stats, now_ns);

@@ -28,10 +28,10 @@ pub use writer::{LogOptions, LogSink, LogSummary, LogWriter};
 /// checkout), else `None`. Read at run time so a commit does not force a rebuild.
 #[must_use]
 pub fn git_commit() -> Option<String> {
-    if let Ok(c) = std::env::var("EXCAVATOR_GIT_COMMIT") {
-        if !c.trim().is_empty() {
-            return Some(c.trim().to_string());
-        }
+    if let Ok(c) = std::env::var("EXCAVATOR_GIT_COMMIT")
+        && !c.trim().is_empty()
+    {
+        return Some(c.trim().to_string());
     }
     let exe = std::env::current_exe().ok()?;
     let dir = exe.parent()?;

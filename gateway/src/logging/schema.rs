@@ -329,21 +329,21 @@ fn check_value(p: &Value, v: &Value) -> Result<(), String> {
     if !type_ok(&p["type"], v) {
         return Err(format!("{v} is not of type {}", p["type"]));
     }
-    if let Some(e) = p["enum"].as_array() {
-        if !e.contains(v) {
-            return Err(format!("{v} not in {}", p["enum"]));
-        }
+    if let Some(e) = p["enum"].as_array()
+        && !e.contains(v)
+    {
+        return Err(format!("{v} not in {}", p["enum"]));
     }
     if let Some(a) = v.as_array() {
-        if let Some(n) = p["minItems"].as_u64() {
-            if (a.len() as u64) < n {
-                return Err(format!("{} items, at least {n} required", a.len()));
-            }
+        if let Some(n) = p["minItems"].as_u64()
+            && (a.len() as u64) < n
+        {
+            return Err(format!("{} items, at least {n} required", a.len()));
         }
-        if let Some(n) = p["maxItems"].as_u64() {
-            if a.len() as u64 > n {
-                return Err(format!("{} items, at most {n} allowed", a.len()));
-            }
+        if let Some(n) = p["maxItems"].as_u64()
+            && a.len() as u64 > n
+        {
+            return Err(format!("{} items, at most {n} allowed", a.len()));
         }
         for item in a {
             if !type_ok(&p["items"]["type"], item) {

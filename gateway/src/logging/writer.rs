@@ -83,6 +83,9 @@ impl LogSummary {
     }
 }
 
+// The record travels by value on purpose: the queue's slots are preallocated, so queueing
+// never allocates (a Box per record would, on the real-time thread).
+#[allow(clippy::large_enum_variant)]
 enum Msg {
     Record(Record),
     Finish(Vec<(String, BTreeMap<String, String>)>),
@@ -113,6 +116,18 @@ impl LogSink {
                 self.dropped.fetch_add(1, Ordering::Relaxed);
                 false
             }
+        }
+    }
+
+    /// Queues a record, waiting while the queue is full: for shells that are not real time
+    /// (the lockstep simulation, replay), where a complete log matters more than latency.
+    /// `false` if the writer has stopped.
+    pub fn log_blocking(&self, r: &Record) -> bool {
+        if self.tx.send(Msg::Record(*r)).is_ok() {
+            true
+        } else {
+            self.dropped.fetch_add(1, Ordering::Relaxed);
+            false
         }
     }
 
@@ -388,17 +403,17 @@ impl Worker {
                 }
             }
         }
-        if !self.failed {
-            if let Err(e) = self.w.finish() {
-                self.fail("finish", &e);
-            }
+        if !self.failed
+            && let Err(e) = self.w.finish()
+        {
+            self.fail("finish", &e);
         }
         // Make the summary section durable too.
         let mut file = self.w.into_inner();
-        if let Err(e) = file.flush() {
-            if self.summary.error.is_none() {
-                self.summary.error = Some(format!("final flush: {e}"));
-            }
+        if let Err(e) = file.flush()
+            && self.summary.error.is_none()
+        {
+            self.summary.error = Some(format!("final flush: {e}"));
         }
         drop(file);
         self.summary.bytes = std::fs::metadata(&self.summary.path).map_or(0, |m| m.len());

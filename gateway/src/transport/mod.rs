@@ -225,10 +225,10 @@ impl Transport {
 
     /// Ends a batch: the tunnel sends its datagram; the others send frame by frame already.
     pub fn flush(&mut self) {
-        if let CanPort::Tunnel(p) = &mut self.port {
-            if !p.flush() {
-                self.counters.tx_dropped += 1;
-            }
+        if let CanPort::Tunnel(p) = &mut self.port
+            && !p.flush()
+        {
+            self.counters.tx_dropped += 1;
         }
     }
 }

@@ -197,10 +197,10 @@ fn spawn_state_watcher(
                         if last != Some(c) {
                             // After the first read only changes matter; the first is sent
                             // too unless it is the normal state.
-                            if last.is_some() || c != BusCondition::ErrorActive {
-                                if tx.blocking_send(c).is_err() {
-                                    return;
-                                }
+                            if (last.is_some() || c != BusCondition::ErrorActive)
+                                && tx.blocking_send(c).is_err()
+                            {
+                                return;
                             }
                             last = Some(c);
                         }

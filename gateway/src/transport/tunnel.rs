@@ -159,10 +159,10 @@ impl TunnelPort {
         match tunnel::decode_into(&self.rx_buf[..n], &mut self.pending[..]) {
             Ok(s) => {
                 self.counters.datagrams_rx += 1;
-                if let Some(last) = self.last_rx_seq {
-                    if s.seq != last.wrapping_add(1) {
-                        self.counters.sequence_gaps += 1;
-                    }
+                if let Some(last) = self.last_rx_seq
+                    && s.seq != last.wrapping_add(1)
+                {
+                    self.counters.sequence_gaps += 1;
                 }
                 self.last_rx_seq = Some(s.seq);
                 self.counters.bad_frames += s.skipped as u64;

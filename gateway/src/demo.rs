@@ -1,0 +1,287 @@
+//! `gateway demo`: the embedded default. The simulated excavator in-process (the lockstep shell
+//! of [`crate::sim`], as fast as the CPU allows, deterministic), the configured controller,
+//! the scrap-handling task with the payload picked up at the grasp point; an MCAP log of the
+//! whole run, a PNG of references against joints, a summary table and a JSON line.
+//!
+//! The controller is `[controller] mode` of the config. When that is the NMPC and its model
+//! files are missing or unusable (before the training issue ships one), the demo runs the PID
+//! baseline instead and says so in the table and in the JSON (`controller`,
+//! `controller_fallback`), never silently.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use crate::GatewayError;
+use crate::clock::SIM_EPOCH_UNIX_NS;
+use crate::config::GatewayConfig;
+use crate::control::ControlLaw;
+use crate::core::GatewayOptions;
+use crate::logging::{LogOptions, LogSummary, LogWriter};
+use crate::plot::PlotData;
+use crate::record::{Record, TaskEvent};
+use crate::sim::{Simulation, TaskReport};
+
+/// The `configs/` directory: `./configs` when run from the repository root, else the one
+/// next to this crate's sources (a `cargo run` from anywhere in the checkout).
+#[must_use]
+pub fn configs_dir() -> PathBuf {
+    let here = PathBuf::from("configs");
+    if here.join("excavator-22t.toml").is_file() {
+        return here;
+    }
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs")
+}
+
+/// What `gateway demo` did.
+#[derive(Debug, Clone)]
+pub struct DemoReport {
+    /// The task's outcome (from the lockstep shell).
+    pub task: TaskReport,
+    /// Waypoint names from the task file.
+    pub waypoint_names: Vec<String>,
+    /// The controller that ran (`nmpc`, `pid`).
+    pub controller: &'static str,
+    /// Why the configured controller was replaced, if it was.
+    pub controller_fallback: Option<String>,
+    /// The log.
+    pub log: LogSummary,
+    /// The plot.
+    pub png: PathBuf,
+    /// Whether the plot has its labels (a font was found).
+    pub png_labelled: bool,
+}
+
+/// The control law of `cfg`, falling back to the PID baseline when the NMPC's model cannot
+/// be loaded. Returns the law, its name, and the reason for a fallback.
+///
+/// # Errors
+/// The PID baseline cannot be built either.
+pub fn law_with_fallback(
+    cfg: &GatewayConfig,
+) -> Result<(ControlLaw, &'static str, Option<String>), GatewayError> {
+    match ControlLaw::from_config(cfg) {
+        Ok(l @ ControlLaw::Nmpc(_)) => Ok((l, "nmpc", None)),
+        Ok(l) => Ok((l, "pid", None)),
+        Err(e) => {
+            let why = e.to_string();
+            tracing::warn!("the NMPC cannot run ({why}); running the PID baseline instead");
+            Ok((ControlLaw::Pid(ControlLaw::pid(cfg)?), "pid", Some(why)))
+        }
+    }
+}
+
+/// SHA-256 of the model files named in `[controller.model]`, hex, if they exist.
+#[must_use]
+pub fn model_hash(cfg: &GatewayConfig) -> Option<String> {
+    use sha2::Digest as _;
+    let (w, m) = cfg.controller.model.paths_in(&cfg.source.dir);
+    let mut h = sha2::Sha256::new();
+    h.update(std::fs::read(w).ok()?);
+    h.update(std::fs::read(m).ok()?);
+    Some(h.finalize().iter().map(|b| format!("{b:02x}")).collect())
+}
+
+/// Runs the demo with `cfg`, writing the log and the plot into `out_dir`.
+///
+/// # Errors
+/// Config (no `[plant]`, no task file), controller, log file, plot.
+pub fn run(cfg: &GatewayConfig, out_dir: &Path) -> Result<DemoReport, GatewayError> {
+    let task_file = cfg.task.file.as_ref().ok_or_else(|| {
+        GatewayError::Config(crate::error::ConfigError::Field {
+            path: "task.file".into(),
+            value: "(absent)".into(),
+            rule: "the demo needs a waypoint task".into(),
+        })
+    })?;
+    let task = crate::task::TaskFile::load(&cfg.resolve_path(task_file))?;
+    let sim_cfg = cfg.sim.clone().ok_or_else(|| {
+        GatewayError::Config(crate::error::ConfigError::Field {
+            path: "sim".into(),
+            value: "(absent)".into(),
+            rule: "the demo needs a [sim] table (max_duration_s, settle_s)".into(),
+        })
+    })?;
+    let (law, controller, controller_fallback) = law_with_fallback(cfg)?;
+    let mut sim = Simulation::new(cfg, law, GatewayOptions::default())?;
+
+    let stamp = crate::logging::utc_stamp(crate::remote::unix_now_ns() / 1_000_000_000);
+    let mcap_path = out_dir.join(format!("demo-{stamp}.mcap"));
+    let png = out_dir.join(format!("demo-{stamp}.png"));
+    let mut meta = crate::commands::start_metadata(cfg, "demo");
+    let mut ctl = BTreeMap::new();
+    ctl.insert("controller".into(), controller.to_string());
+    if let Some(f) = &controller_fallback {
+        ctl.insert("fallback_reason".into(), f.clone());
+    }
+    ctl.insert(
+        "model_sha256".into(),
+        model_hash(cfg).unwrap_or_else(|| "none".into()),
+    );
+    ctl.insert("task".into(), task.name.clone());
+    meta.push(("controller".into(), ctl));
+    let writer = LogWriter::create(LogOptions {
+        path: mcap_path,
+        compression: cfg.logging.compression,
+        chunk_period_ms: cfg.logging.chunk_period_ms,
+        queue_records: cfg.logging.queue_records as usize,
+        bus_names: vec![cfg.transport.interface.clone()],
+        unix_offset_ns: SIM_EPOCH_UNIX_NS,
+        metadata: meta,
+    })?;
+    let sink = writer.sink();
+
+    let mut plot = PlotData {
+        title: format!("gateway demo: {} ({controller})", task.name),
+        ..PlotData::default()
+    };
+    let deg = f64::to_degrees;
+    let report = {
+        let mut on_record = |r: &Record| {
+            // The lockstep shell is faster than real time: wait for the writer rather than drop.
+            sink.log_blocking(r);
+            match r {
+                Record::State(s) => {
+                    let t = s.t_ns as f64 * 1e-9;
+                    // Before the estimator has its window the angles are not valid: not plotted.
+                    for j in (0..3).filter(|&j| s.valid[j]) {
+                        plot.joints[j].q.push((t, deg(s.x[j])));
+                    }
+                }
+                Record::Reference(rf) => {
+                    let t = rf.t_ns as f64 * 1e-9;
+                    for j in 0..3 {
+                        plot.joints[j].r.push((t, deg(rf.r_y[j])));
+                    }
+                }
+                Record::Task(tr) => {
+                    if let TaskEvent::WaypointReached { index, .. } = tr.event {
+                        plot.waypoints.push((tr.t_ns as f64 * 1e-9, index));
+                    }
+                }
+                _ => {}
+            }
+        };
+        sim.run_task(
+            task.goal,
+            sim_cfg.settle_s,
+            sim_cfg.max_duration_s,
+            &mut on_record,
+        )
+    };
+    let mut fin = crate::commands::summary_metadata(sim.gateway().counters(), None);
+    fin.1
+        .insert("task_completed".into(), report.completed.to_string());
+    fin.1
+        .insert("flow_efficiency".into(), report.flow_efficiency.to_string());
+    fin.1
+        .insert("engine_energy_j".into(), report.engine_energy_j.to_string());
+    let log = writer.finish(vec![fin])?;
+    let png_labelled = crate::plot::joints_png(&png, &plot)?;
+    Ok(DemoReport {
+        task: report,
+        waypoint_names: task.waypoint_names,
+        controller,
+        controller_fallback,
+        log,
+        png,
+        png_labelled,
+    })
+}
+
+/// The summary table.
+#[must_use]
+pub fn table(r: &DemoReport) -> String {
+    let t = &r.task;
+    let mut s = String::new();
+    s.push_str(&format!(
+        "gateway demo: task {} in {:.1} s simulated ({:.0}x real time), controller {}{}\n\n",
+        if t.completed {
+            "COMPLETED"
+        } else {
+            "NOT COMPLETED"
+        },
+        t.duration_s,
+        t.realtime_factor,
+        r.controller,
+        r.controller_fallback
+            .as_ref()
+            .map_or(String::new(), |f| format!(" (NMPC unavailable: {f})"))
+    ));
+    s.push_str("  #  waypoint        reached  final error (rad)  settle (s)\n");
+    for w in &t.waypoints {
+        let name = r
+            .waypoint_names
+            .get(usize::from(w.index))
+            .map_or("?", String::as_str);
+        s.push_str(&format!(
+            "  {:<2} {:<15} {:<8} {:>17.4}  {:>10.2}\n",
+            w.index,
+            name,
+            if w.reached { "yes" } else { "NO" },
+            w.final_error_rad,
+            w.settle_s
+        ));
+    }
+    s.push_str(&format!(
+        "\n  flow efficiency      {:.3}\n  engine energy        {:.1} kJ\n  tick p50 / p99       {:.3} / {:.3} ms\n  faults               {}\n  MCAP                 {} ({} messages, {} bytes)\n  plot                 {}{}\n",
+        t.flow_efficiency,
+        t.engine_energy_j * 1e-3,
+        t.tick_ms_p50,
+        t.tick_ms_p99,
+        if t.fault_names.is_empty() {
+            "none".to_string()
+        } else {
+            t.fault_names.join(", ")
+        },
+        r.log.path.display(),
+        r.log.total_messages(),
+        r.log.bytes,
+        r.png.display(),
+        if r.png_labelled { "" } else { " (no font found: unlabelled)" }
+    ));
+    s
+}
+
+/// The JSON line: `task_completed`, `waypoints` (each with `final_error_rad` and `settle_s`),
+/// `flow_efficiency`, `engine_energy` (J), `tick_ms_p50`, `tick_ms_p99`, `faults`, `mcap`,
+/// and `png`, `controller`, `controller_fallback`, `duration_s`, `realtime_factor`.
+#[must_use]
+pub fn json(r: &DemoReport) -> String {
+    let t = &r.task;
+    let num = |v: f64| {
+        if v.is_finite() {
+            serde_json::json!(v)
+        } else {
+            serde_json::Value::Null
+        }
+    };
+    let wps: Vec<_> = t
+        .waypoints
+        .iter()
+        .map(|w| {
+            serde_json::json!({
+                "index": w.index,
+                "name": r.waypoint_names.get(usize::from(w.index)),
+                "reached": w.reached,
+                "final_error_rad": num(w.final_error_rad),
+                "settle_s": num(w.settle_s),
+            })
+        })
+        .collect();
+    serde_json::json!({
+        "task_completed": t.completed,
+        "waypoints": wps,
+        "flow_efficiency": num(t.flow_efficiency),
+        "engine_energy": num(t.engine_energy_j),
+        "tick_ms_p50": num(t.tick_ms_p50),
+        "tick_ms_p99": num(t.tick_ms_p99),
+        "faults": t.fault_names,
+        "mcap": r.log.path.display().to_string(),
+        "png": r.png.display().to_string(),
+        "controller": r.controller,
+        "controller_fallback": r.controller_fallback,
+        "duration_s": num(t.duration_s),
+        "realtime_factor": num(t.realtime_factor),
+    })
+    .to_string()
+}

@@ -1,0 +1,270 @@
+//! The real-time shell in real time: the core on the tokio loop, the simulated machine on
+//! another thread behind the in-process channel bus, and a remote station on loopback UDP
+//! speaking the authenticated link. Checks the 50 Hz tick, the link (mode request,
+//! telemetry, a forged datagram dropped and counted, an oversized one dropped at the socket),
+//! and that shutdown leaves the safe state as the last frames on the bus.
+
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+use drivers::BusMessage;
+use drivers::link::{
+    AuthSuite, Direction, LinkKey, LinkMessage, LinkReceiver, LinkSender, MAX_PACKET_LEN,
+    ModeRequest, OperatingMode, ReceiverLimits,
+};
+use drivers::valve::ValveState;
+use gateway::clock::Clock;
+use gateway::config::GatewayConfig;
+use gateway::control::{ControlError, ControlInput, ControlLaw, ControlOutput, ControlStep};
+use gateway::core::{Gateway, GatewayOptions};
+use gateway::link::LinkEndpoint;
+use gateway::outputs::Outputs;
+use gateway::rt::{self, RtIo, RtStats};
+use gateway::transport::{CanPort, Transport, channel};
+
+/// A law that holds still: zero valve command at the lowest gear.
+struct Hold {
+    rpm: f64,
+}
+
+impl ControlStep for Hold {
+    fn horizon(&self) -> usize {
+        10
+    }
+    fn start_task(&mut self) {}
+    fn observe(&mut self, _: &ControlInput<'_>) -> Result<(), ControlError> {
+        Ok(())
+    }
+    fn step(&mut self, _: &ControlInput<'_>, out: &mut ControlOutput) -> Result<(), ControlError> {
+        out.u = [0.0; 3];
+        out.engine_rpm = self.rpm;
+        Ok(())
+    }
+}
+
+fn config() -> GatewayConfig {
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs");
+    GatewayConfig::embedded_demo(&dir).unwrap()
+}
+
+/// The simulated machine at the gateway's start pose (the plant file's own initial pose is for
+/// other scenarios), in real time behind the channel bus.
+fn spawn_plant(
+    cfg: &GatewayConfig,
+    peer: channel::ChannelPeer,
+    stop: Arc<AtomicBool>,
+) -> std::thread::JoinHandle<channel::PeerLog> {
+    let mut plant_cfg = cfg.plant.clone().expect("demo config has [plant]");
+    plant_cfg.initial.swing_deg = cfg.machine.start_pose_deg[0];
+    plant_cfg.initial.boom_deg = cfg.machine.start_pose_deg[1];
+    plant_cfg.initial.arm_deg = cfg.machine.start_pose_deg[2];
+    let tables = plant::MachineTables {
+        plant: plant_cfg,
+        kinematics: cfg.kinematics.clone(),
+        bus: cfg.bus,
+    };
+    channel::spawn_simulated_machine(&tables, peer, stop, Duration::from_micros(500), true).unwrap()
+}
+
+#[test]
+fn shell_ticks_at_50_hz_serves_the_link_and_leaves_the_safe_state() {
+    let mut cfg = config();
+    cfg.link.enabled = true;
+    let key = LinkKey::from_bytes([0x5A; 32]);
+    let clock = Clock::monotonic();
+    let opts = GatewayOptions {
+        link_key: Some(key.clone()),
+        link_session: 0xC0FFEE,
+        ..GatewayOptions::default()
+    };
+    let rpm = cfg.machine.gears_rpm[0];
+    let mut gw = Gateway::new(
+        &cfg,
+        ControlLaw::Custom(Box::new(Hold { rpm })),
+        clock.clone(),
+        opts,
+    )
+    .unwrap();
+    let (port, peer) = channel::pair(1024);
+    let stop = Arc::new(AtomicBool::new(false));
+    let plant = spawn_plant(&cfg, peer, stop.clone());
+
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .unwrap();
+    let station_sock = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
+    let station_addr = station_sock.local_addr().unwrap();
+    let gw_sock = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
+    let gw_addr = gw_sock.local_addr().unwrap();
+
+    let (stats, telemetry) = rt.block_on(async {
+        let mut io = RtIo {
+            transport: Transport::from_port(CanPort::Channel(port), "sim0"),
+            link: Some(LinkEndpoint::from_std(gw_sock, Some(station_addr)).unwrap()),
+            log: None,
+        };
+        let mut out = Outputs::new(4096);
+        let mut stats = RtStats::default();
+        let station = async {
+            station_sock.set_nonblocking(true).unwrap();
+            let s = tokio::net::UdpSocket::from_std(station_sock).unwrap();
+            let unix = || {
+                std::time::SystemTime::now()
+                    .duration_since(std::time::UNIX_EPOCH)
+                    .unwrap()
+                    .as_nanos() as u64
+            };
+            let mut tx = LinkSender::new(
+                &key,
+                AuthSuite::ChaCha20Poly1305,
+                Direction::StationToGateway,
+                77,
+            );
+            let mut rx = LinkReceiver::new(
+                &key,
+                AuthSuite::ChaCha20Poly1305,
+                Direction::GatewayToStation,
+                ReceiverLimits {
+                    max_age_ns: 500_000_000,
+                    max_future_ns: 100_000_000,
+                },
+            );
+            let mut buf = [0u8; MAX_PACKET_LEN];
+            let mut telemetry = Vec::new();
+            let t0 = Instant::now();
+            let mut k = 0u32;
+            while t0.elapsed() < Duration::from_millis(2500) {
+                // Heartbeat every 100 ms; run request at 0.5 s; a forged packet at 1 s; an
+                // oversized datagram at 1.2 s.
+                let n = tx
+                    .seal(&LinkMessage::Heartbeat { counter: k }, unix(), &mut buf)
+                    .unwrap();
+                s.send_to(&buf[..n], gw_addr).await.unwrap();
+                if k == 5 {
+                    let n = tx
+                        .seal(&LinkMessage::Mode(ModeRequest::Run), unix(), &mut buf)
+                        .unwrap();
+                    s.send_to(&buf[..n], gw_addr).await.unwrap();
+                }
+                if k == 10 {
+                    let n = tx
+                        .seal(&LinkMessage::Heartbeat { counter: 999 }, unix(), &mut buf)
+                        .unwrap();
+                    buf[n - 1] ^= 0x01;
+                    s.send_to(&buf[..n], gw_addr).await.unwrap();
+                }
+                if k == 12 {
+                    s.send_to(&[0u8; MAX_PACKET_LEN + 10], gw_addr)
+                        .await
+                        .unwrap();
+                }
+                k += 1;
+                let until = tokio::time::Instant::now() + Duration::from_millis(100);
+                loop {
+                    let r = tokio::time::timeout_at(until, s.recv_from(&mut buf)).await;
+                    let Ok(Ok((n, _))) = r else { break };
+                    if let Ok(p) = rx.open(&mut buf[..n], unix()) {
+                        if let LinkMessage::Telemetry(t) = p.msg {
+                            telemetry.push((t0.elapsed(), t));
+                        }
+                    }
+                }
+            }
+            telemetry
+        };
+        let shutdown = tokio::time::sleep(Duration::from_millis(2600));
+        let (exit, telemetry) = tokio::join!(
+            rt::run(
+                &mut gw,
+                cfg.period_ns(),
+                &mut io,
+                &mut out,
+                &mut stats,
+                shutdown
+            ),
+            station
+        );
+        assert_eq!(exit.unwrap(), rt::Exit::Shutdown);
+        stats.tx_dropped += io.link.as_ref().unwrap().counters().rx_oversize * 1000;
+        (stats, telemetry)
+    });
+    stop.store(true, Ordering::Relaxed);
+    let frames = plant.join().unwrap().received;
+
+    // 2.6 s at 50 Hz.
+    assert!((125..=131).contains(&stats.ticks), "{} ticks", stats.ticks);
+    assert_eq!(stats.missed_ticks, 0);
+    // The oversized datagram was counted at the socket (folded into tx_dropped above).
+    assert_eq!(
+        stats.tx_dropped, 1000,
+        "one oversized datagram, no frame dropped"
+    );
+    let c = gw.counters();
+    assert_eq!(
+        c.link_dropped[gateway::record::LinkDrop::Tag as usize],
+        1,
+        "{c:?}"
+    );
+    assert!(c.link_accepted >= 24, "{c:?}");
+
+    // Telemetry at the configured period, showing the run request took effect.
+    let period_ms = f64::from(cfg.link.telemetry_period_ms);
+    let expect = 2500.0 / period_ms;
+    assert!(
+        (telemetry.len() as f64) > 0.8 * expect && (telemetry.len() as f64) < 1.2 * expect,
+        "{} telemetry datagrams in 2.5 s at {period_ms} ms",
+        telemetry.len()
+    );
+    let modes: Vec<_> = telemetry
+        .iter()
+        .map(|(d, t)| (d.as_millis(), t.mode, t.faults))
+        .collect();
+    assert!(
+        telemetry.iter().any(|(_, t)| t.mode == OperatingMode::Run),
+        "mode never became run: {modes:?}"
+    );
+
+    // Valve commands for all three sections at 50 Hz reached the machine.
+    let map = gw.bus_map();
+    let valves: Vec<_> = frames
+        .iter()
+        .filter_map(|(t, f)| match map.classify(f) {
+            Ok(BusMessage::ValveCommand { joint, command }) => Some((*t, joint, command)),
+            _ => None,
+        })
+        .collect();
+    let per_joint = valves.len() / 3;
+    assert!(
+        (120..=135).contains(&per_joint),
+        "{per_joint} commands per section"
+    );
+    // The last command of every section is Block with zero flow: the safe state at exit.
+    for j in drivers::Joint::ALL {
+        let last = valves.iter().rev().find(|(_, jj, _)| *jj == j).unwrap();
+        assert_eq!(last.2.state, ValveState::Block, "{j:?}");
+        assert_eq!(last.2.to_u(), 0.0);
+    }
+    assert_eq!(stats.shutdown_frames, 4);
+    // And the TSC1 override is released.
+    let last_tsc1 = frames
+        .iter()
+        .rev()
+        .find_map(|(_, f)| match map.classify(f) {
+            Ok(BusMessage::Tsc1(t)) => Some(t),
+            _ => None,
+        })
+        .unwrap();
+    assert_eq!(
+        last_tsc1.override_mode,
+        drivers::engine::OverrideMode::Disabled
+    );
+    println!(
+        "{{\"test\":\"rt_shell\",\"ticks\":{},\"jitter_us_p99\":{},\"tick_to_tx_us_p99\":{},\"rx_to_handled_us_p99\":{}}}",
+        stats.ticks,
+        stats.jitter.percentile_us(0.99),
+        stats.tick_to_tx.percentile_us(0.99),
+        stats.rx_to_handled.percentile_us(0.99)
+    );
+}
