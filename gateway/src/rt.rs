@@ -260,6 +260,9 @@ pub struct RtStats {
     pub jitter: Histogram,
     /// Interval wake-up to the tick's last frame handed to the transport.
     pub tick_to_tx: Histogram,
+    /// The tick's scheduled instant to its last frame handed to the transport: jitter plus
+    /// the tick's work, i.e. how late the valves get the command against the 20 ms grid.
+    pub deadline_to_tx: Histogram,
     /// A frame's receive timestamp (kernel, or in-process send time) to the end of
     /// `handle_can` for it.
     pub rx_to_handled: Histogram,
@@ -304,20 +307,11 @@ fn to_mono(unix_ns: u64, unix_at_zero: u64) -> u64 {
     unix_ns.saturating_sub(unix_at_zero)
 }
 
-fn drain(out: &mut Outputs, io: &mut RtIo, stats: &mut RtStats, now_ns: u64) {
+/// Sends what the core produced and queues its records (the core logs its own frames as
+/// `CanTx` records, so the frames are not logged again here).
+fn drain(out: &mut Outputs, io: &mut RtIo, stats: &mut RtStats) {
     for f in &out.frames {
-        if io.transport.send(&f.frame) {
-            if let Some(log) = &io.log
-                && !log.log(&Record::CanTx(CanRecord {
-                    t_ns: now_ns,
-                    kernel_ts_ns: None,
-                    bus: f.bus,
-                    frame: f.frame,
-                }))
-            {
-                stats.log_dropped += 1;
-            }
-        } else {
+        if !io.transport.send(&f.frame) {
             stats.tx_dropped += 1;
         }
     }
@@ -399,18 +393,13 @@ pub async fn run(
                 }
                 io.transport.flush();
                 if n_frames > 0 {
-                    stats.tick_to_tx.record(monotonic_ns().saturating_sub(t.woke_ns));
+                    let sent = monotonic_ns();
+                    stats.tick_to_tx.record(sent.saturating_sub(t.woke_ns));
+                    stats.deadline_to_tx.record(sent.saturating_sub(t.scheduled_ns));
                 }
                 gw.after_send();
-                if let Some(log) = &io.log {
-                    for f in &out.frames {
-                        if !log.log(&Record::CanTx(CanRecord { t_ns: now_ns, kernel_ts_ns: None, bus: f.bus, frame: f.frame })) {
-                            stats.log_dropped += 1;
-                        }
-                    }
-                }
                 out.frames.clear();
-                drain(out, io, stats, now_ns);
+                drain(out, io, stats);
             }
             ev = io.transport.recv(), if rx_ready => {
                 let now_ns = gw.clock().now_ns();
@@ -448,7 +437,7 @@ pub async fn run(
                 if rx_backoff_until.is_some_and(|t| Instant::now() >= t) {
                     rx_backoff_until = None;
                 }
-                drain(out, io, stats, now_ns);
+                drain(out, io, stats);
             }
             () = async {
                 match rx_backoff_until {
@@ -473,8 +462,7 @@ pub async fn run(
                 if accepted && let Some(link) = io.link.as_mut() {
                     link.accepted_last();
                 }
-                let now_ns = gw.clock().now_ns();
-                drain(out, io, stats, now_ns);
+                drain(out, io, stats);
             }
         }
     };

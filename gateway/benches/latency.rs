@@ -1,0 +1,170 @@
+//! Latency of the gateway in real time on the in-process bus: the real-time shell
+//! (`gateway::rt`) with the configured controller (the NMPC with the shipped model, or the PID
+//! baseline when no model ships yet) running the scrap-handling task against the simulated
+//! machine on another thread, for `--seconds` of wall time.
+//!
+//! ```text
+//! cargo bench -p gateway --bench latency -- [--seconds 20] [--rt-priority 80]
+//! ```
+//!
+//! One JSON line per result (µs):
+//! - `tick_jitter_us`: timer wake-up minus the tick's scheduled instant.
+//! - `frame_in_to_handled_us`: a sensor frame's send stamp (the in-process bus's stand-in for
+//!   the kernel receive timestamp) to the end of the core's `handle_can` for it.
+//! - `deadline_to_valve_out_us`: the tick's scheduled instant to its last valve/TSC1 frame
+//!   handed to the bus (jitter + estimate + supervisor + controller + frames).
+//! - `tick_to_valve_out_us`: timer wake-up to that frame (the work alone).
+//! - `sensor_in_to_valve_out_us`: the path a sensor frame takes inside the gateway, bounded
+//!   per quantile as `frame_in_to_handled + tick_to_valve_out` (the tick waits for the 20 ms
+//!   grid in between by design; that wait is the sampling period, not gateway latency).
+//!
+//! Each line has `budget_us` and `ok` where DESIGN.md sets a budget (1000 µs p99).
+
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Duration;
+
+use drivers::link::ModeRequest;
+use gateway::clock::Clock;
+use gateway::config::GatewayConfig;
+use gateway::core::{Gateway, GatewayOptions};
+use gateway::outputs::Outputs;
+use gateway::rt::{self, Histogram, RtIo, RtStats};
+use gateway::transport::{CanPort, Transport, channel};
+
+fn arg<T: std::str::FromStr>(name: &str) -> Option<T> {
+    let a: Vec<String> = std::env::args().collect();
+    a.iter()
+        .position(|x| x == name)
+        .and_then(|i| a.get(i + 1))
+        .and_then(|v| v.parse().ok())
+}
+
+fn line(metric: &str, h: &Histogram, budget_us: Option<f64>, extra: &str) {
+    let p99 = h.percentile_us(0.99);
+    let budget = budget_us.map_or(String::new(), |b| {
+        format!(",\"budget_us\":{b},\"ok\":{}", p99 <= b)
+    });
+    println!(
+        "{{\"bench\":\"gateway_latency\",\"metric\":\"{metric}\",\"n\":{},\"p50\":{},\"p99\":{},\"p999\":{},\"max\":{:.1},\"mean\":{:.1}{budget}{extra}}}",
+        h.count(),
+        h.percentile_us(0.5),
+        p99,
+        h.percentile_us(0.999),
+        h.max_us(),
+        h.mean_us()
+    );
+}
+
+fn main() {
+    let seconds: f64 = arg("--seconds").unwrap_or(20.0);
+    let rt_priority: Option<i32> = arg("--rt-priority");
+    let configs = gateway::demo::configs_dir();
+    let mut cfg = GatewayConfig::embedded_demo(&configs).expect("embedded demo config");
+    cfg.link.enabled = false;
+    cfg.logging.enabled = false;
+    let (law, law_name, fallback) = gateway::demo::law_with_fallback(&cfg).expect("control law");
+    let task = gateway::task::TaskFile::load(
+        &cfg.resolve_path(cfg.task.file.as_ref().expect("demo task")),
+    )
+    .expect("task file");
+    let tables = gateway::commands::sim_tables(&cfg).expect("[plant]");
+    let period_ns = cfg.period_ns();
+
+    let stop = Arc::new(AtomicBool::new(false));
+    let (port, peer) = channel::pair(1024);
+    let machine = channel::spawn_simulated_machine(
+        &tables,
+        peer,
+        stop.clone(),
+        Duration::from_micros(500),
+        false,
+    )
+    .expect("simulated machine");
+
+    let loop_thread = std::thread::Builder::new()
+        .name("gw-loop".into())
+        .spawn(move || {
+            let sched = match rt_priority.map(rt::set_realtime_priority) {
+                Some(Ok(())) => "sched_fifo",
+                Some(Err(e)) => {
+                    eprintln!("{e}");
+                    "other (SCHED_FIFO refused)"
+                }
+                None => "other",
+            };
+            let mut gw = Gateway::new(&cfg, law, Clock::monotonic(), GatewayOptions::default())
+                .expect("gateway");
+            let runtime = tokio::runtime::Builder::new_current_thread()
+                .enable_all()
+                .build()
+                .unwrap();
+            let stats = runtime.block_on(async {
+                let mut io = RtIo {
+                    transport: Transport::from_port(CanPort::Channel(port), "sim0"),
+                    link: None,
+                    log: None,
+                };
+                let mut out = Outputs::new(4096);
+                let mut stats = RtStats::default();
+                // One second at rest (estimator windows, controller history), then the task.
+                let warm = tokio::time::sleep(Duration::from_secs(1));
+                rt::run(&mut gw, period_ns, &mut io, &mut out, &mut stats, warm)
+                    .await
+                    .unwrap();
+                gw.set_goal(0, task.goal);
+                let now = gw.clock().now_ns();
+                gw.request_mode(now, ModeRequest::Run);
+                let mut stats = RtStats::default();
+                let run = tokio::time::sleep(Duration::from_secs_f64(seconds));
+                rt::run(&mut gw, period_ns, &mut io, &mut out, &mut stats, run)
+                    .await
+                    .unwrap();
+                stats
+            });
+            (stats, sched, *gw.counters(), gw.mode(), gw.faults().bits())
+        })
+        .unwrap();
+    let (stats, sched, counters, mode, faults) = loop_thread.join().unwrap();
+    stop.store(true, Ordering::Relaxed);
+    let m = machine.join().unwrap();
+
+    let common = format!(
+        ",\"law\":\"{law_name}\",\"law_fallback\":{},\"sched\":\"{sched}\",\"seconds\":{seconds},\"cpus\":{}",
+        fallback.map_or("null".into(), |f| format!("{f:?}")),
+        std::thread::available_parallelism().map_or(0, |n| n.get())
+    );
+    line("tick_jitter_us", &stats.jitter, Some(1000.0), &common);
+    line(
+        "frame_in_to_handled_us",
+        &stats.rx_to_handled,
+        None,
+        &common,
+    );
+    line(
+        "deadline_to_valve_out_us",
+        &stats.deadline_to_tx,
+        None,
+        &common,
+    );
+    line("tick_to_valve_out_us", &stats.tick_to_tx, None, &common);
+    let bound = |p: f64| stats.rx_to_handled.percentile_us(p) + stats.tick_to_tx.percentile_us(p);
+    println!(
+        "{{\"bench\":\"gateway_latency\",\"metric\":\"sensor_in_to_valve_out_us\",\"p50\":{},\"p99\":{},\"budget_us\":1000,\"ok\":{},\"kind\":\"bound: frame_in_to_handled + tick_to_valve_out per quantile\"{common}}}",
+        bound(0.5),
+        bound(0.99),
+        bound(0.99) <= 1000.0
+    );
+    println!(
+        "{{\"bench\":\"gateway_latency\",\"metric\":\"run\",\"ticks\":{},\"missed_ticks\":{},\"controller_steps\":{},\"controller_failures\":{},\"tick_compute_us_max\":{},\"mode_at_end\":\"{}\",\"faults\":{faults},\"machine_frames_sent\":{},\"machine_send_dropped\":{},\"tx_dropped\":{}{common}}}",
+        stats.ticks,
+        stats.missed_ticks,
+        counters.controller_steps,
+        counters.controller_failures,
+        counters.tick_compute_ns_max / 1000,
+        mode.name(),
+        m.sent,
+        m.send_dropped,
+        stats.tx_dropped
+    );
+}
