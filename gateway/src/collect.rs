@@ -7,12 +7,16 @@
 //!   per segment among low / medium / high when `collect.vary_gears`.
 //! - **Closed loop**: joint references `r_j(t) = c_j + A_j sin(2π f_j (t − t_0))` with `A_j` from
 //!   `collect.closed_loop.amplitude_deg[j]` and `f_j` from `collect.closed_loop.frequency_hz`,
-//!   tracked by the PID baseline at `collect.gear`. Each new segment starts where the previous
+//!   tracked by the PID baseline at `collect.gear`; `f_j` is lowered where needed so the peak
+//!   reference speed `A_j 2π f_j` stays within 30 % of the joint's top speed. Each new segment
+//!   starts where the previous
 //!   reference was (`c_j` = the reference at the switch), heading back towards the start pose,
 //!   so the reference is continuous.
-//! - **Monitor**: every tick the estimate is checked against the collect volume (the
-//!   workspace shrunk by `collect.soft_margin_m`, the joint limits by
-//!   `collect.soft_joint_margin_deg`). On a violation the excitation halts at once (the valves
+//! - **Monitor**: every tick the estimate, and the pose it heads for `collect.lookahead_s`
+//!   ahead at its current rates (`q + q̇·T`, the stopping distance of a fast joint), are
+//!   checked against the collect volume (the workspace shrunk by `collect.soft_margin_m`, the
+//!   joint limits by `collect.soft_joint_margin_deg`). On a violation the excitation halts at
+//!   once (the valves
 //!   block that same tick), [`ResetToStart`] drives back to the start pose, and a new segment
 //!   starts. This is not a latched fault: the hard limits of the supervisor stay armed around
 //!   it and latch as always.
@@ -113,6 +117,8 @@ pub struct Collector {
     cfg: CollectConfig,
     machine: MachineConfig,
     reset_cfg: ResetConfig,
+    /// Reset-to-start as collect mode uses it: `[safety.reset]` at `collect.return_speed_deg_s`.
+    return_cfg: ResetConfig,
     soft: Limits,
     rng: ChaCha8Rng,
     pid: Option<Box<dyn ControlStep>>,
@@ -120,6 +126,7 @@ pub struct Collector {
     r_y: Vec<f32>,
     r_yd: Vec<f32>,
     period_ns: u64,
+    lookahead_s: f64,
     phase: Phase,
     phase_end_ns: u64,
     sines: Sines,
@@ -151,6 +158,10 @@ impl Collector {
             cfg: c.clone(),
             machine: cfg.machine.clone(),
             reset_cfg: cfg.safety.reset.clone(),
+            return_cfg: ResetConfig {
+                max_speed_deg_s: c.return_speed_deg_s,
+                ..cfg.safety.reset.clone()
+            },
             soft: Limits::shrunk(
                 &cfg.machine,
                 &cfg.workspace,
@@ -164,6 +175,7 @@ impl Collector {
             r_y: vec![0.0; 3 * n],
             r_yd: vec![0.0; 3 * n],
             period_ns: cfg.period_ns(),
+            lookahead_s: c.lookahead_s,
             phase: Phase::Open,
             phase_end_ns: 0,
             sines: Sines {
@@ -272,7 +284,10 @@ impl Collector {
                     // Head back towards the start pose first, so the centre does not wander.
                     let toward = if start[j] >= c[j] { 1.0 } else { -1.0 };
                     s.amp[j] = toward * a;
-                    s.freq[j] = self.draw(self.cfg.closed_loop.frequency_hz);
+                    // A reference the joint can follow: peak speed A·2πf at most 30 % of the
+                    // joint's top speed.
+                    let f_max = 0.3 * self.machine.max_speed_rad_s()[j] / (TAU * a.max(1e-6));
+                    s.freq[j] = self.draw(self.cfg.closed_loop.frequency_hz).min(f_max);
                     s.center[j] = c[j];
                 }
             }
@@ -368,21 +383,28 @@ impl Collector {
             };
         }
         let q = e.q;
-        let v = self
-            .soft
-            .joints
-            .violation(q)
-            .map(|v| (Fault::JointLimit, v.excess))
-            .or_else(|| {
-                self.soft
-                    .workspace
-                    .violation(q)
-                    .map(|v| (Fault::Workspace, v.excess))
-            });
+        let ahead = [
+            q[0] + e.qd[0] * self.lookahead_s,
+            q[1] + e.qd[1] * self.lookahead_s,
+            q[2] + e.qd[2] * self.lookahead_s,
+        ];
+        let check = |p: [f64; 3]| {
+            self.soft
+                .joints
+                .violation(p)
+                .map(|v| (Fault::JointLimit, v.excess))
+                .or_else(|| {
+                    self.soft
+                        .workspace
+                        .violation(p)
+                        .map(|v| (Fault::Workspace, v.excess))
+                })
+        };
+        let v = check(q).or_else(|| check(ahead));
         if let Some((fault, value)) = v {
             self.halts += 1;
             self.returning = Some(ResetToStart::new(
-                &self.reset_cfg,
+                &self.return_cfg,
                 &self.machine,
                 now_ns,
                 self.soft.excess(q),

@@ -175,6 +175,24 @@ impl Simulation {
         opts: GatewayOptions,
         time: SimTime,
     ) -> Result<Self, GatewayError> {
+        let clock = Clock::simulated(time.clone());
+        Self::with_clock(cfg, law, opts, time, clock)
+    }
+
+    /// As [`Simulation::with_time`], with the gateway on `clock` (e.g. [`Clock::monotonic`],
+    /// so a real sleep inside a controller step counts against its budget). Only the budget
+    /// check and the link's UNIX time read the gateway's clock; the lockstep itself runs on
+    /// `time`.
+    ///
+    /// # Errors
+    /// As [`Simulation::new`].
+    pub fn with_clock(
+        cfg: &GatewayConfig,
+        law: ControlLaw,
+        opts: GatewayOptions,
+        time: SimTime,
+        clock: Clock,
+    ) -> Result<Self, GatewayError> {
         let plant = cfg.plant.clone().ok_or_else(|| {
             GatewayError::Plant("the lockstep simulation needs a [plant] table".into())
         })?;
@@ -189,7 +207,7 @@ impl Simulation {
         machine
             .physics_mut()
             .reset(cfg.machine.start_pose_rad(), 0.0);
-        let gateway = Gateway::new(cfg, law, Clock::simulated(time.clone()), opts)?;
+        let gateway = Gateway::new(cfg, law, clock, opts)?;
         Ok(Self {
             machine,
             gateway,

@@ -472,9 +472,6 @@ fn command_freshness() {
             }
         })
         .collect();
-    for c in cmds.iter().filter(|c| c.u_raw[0].is_nan()).take(5) {
-        eprintln!("{c:?}");
-    }
     let first_bad = cmds
         .iter()
         .position(|c| {

@@ -120,6 +120,12 @@ pub struct CollectConfig {
     pub soft_margin_m: f64,
     /// And the joint limits shrunk by this (deg).
     pub soft_joint_margin_deg: f64,
+    /// The halt also looks this far ahead (s): it checks the pose the machine heads for at
+    /// its current rates, so a fast joint stops inside the collect volume, not past it.
+    pub lookahead_s: f64,
+    /// Speed limit per joint of the drive back to the start pose after a halt (deg/s); the
+    /// rest of the drive is `[safety.reset]`.
+    pub return_speed_deg_s: [f64; 3],
     /// The closed-loop phase.
     pub closed_loop: ClosedLoopCollectConfig,
 }
@@ -150,6 +156,15 @@ impl CollectConfig {
             5.0,
         )?;
         in_range("collect.soft_margin_m", self.soft_margin_m, 0.0, 5.0)?;
+        in_range("collect.lookahead_s", self.lookahead_s, 0.0, 5.0)?;
+        for (i, v) in self.return_speed_deg_s.iter().enumerate() {
+            in_range(
+                &format!("collect.return_speed_deg_s[{i}]"),
+                *v,
+                0.1,
+                m.max_speed_deg_s[i],
+            )?;
+        }
         let span = (m.boom_limits_deg[1] - m.boom_limits_deg[0])
             .min(m.arm_limits_deg[1] - m.arm_limits_deg[0]);
         in_range(

@@ -7,8 +7,9 @@
 //! Per joint, a position loop gives a speed reference
 //! `v_ref = clamp(k_p · (q_start − q), ±v_max)`, and a speed loop gives the valve command
 //! `u = d · [s(v_ref) · dz + (1 − dz) · v_ref / v_full + k_v · (v_ref − q̇) + k_i ∫(v_ref − q̇)]`,
-//! limited to `±u_max` (the integral clamped to `±u_max / 2`: it only has to carry the last
-//! bit of load and friction the feed-forward misses),
+//! limited to `±u_max` (the integral clamped to `±u_max / 2`, integrating only within four
+//! tolerances of the target and dropped when the error changes sign: it only has to carry the
+//! last bit of load and friction the feed-forward misses),
 //! where `d` is the joint's direction ([`crate::control::JOINT_DIRECTION`]: the arm folds in on
 //! a positive command),
 //! `dz` is the valve dead zone, `v_full` the joint's top speed and `s` a smooth sign of the
@@ -57,6 +58,7 @@ pub struct ResetToStart {
     kv: f64,
     ki: f64,
     integral: [f64; 3],
+    last_err: [f64; 3],
     last_ns: Option<u64>,
     u_max: f64,
     tol: f64,
@@ -82,6 +84,7 @@ impl ResetToStart {
             kv: r.speed_gain / DEG,
             ki: r.speed_integral_gain / DEG,
             integral: [0.0; 3],
+            last_err: [0.0; 3],
             last_ns: None,
             u_max: r.u_max,
             tol: r.tolerance_deg * DEG,
@@ -120,7 +123,17 @@ impl ResetToStart {
             let ff = s * self.dead_zone[j] + (1.0 - self.dead_zone[j]) * v_ref / self.v_full[j];
             let dv = v_ref - e.qd[j];
             let lim = 0.5 * self.u_max;
-            self.integral[j] = (self.integral[j] + self.ki * dv * dt).clamp(-lim, lim);
+            let err = self.start[j] - e.q[j];
+            // The integral only carries the last bit near the target: it integrates within four
+            // tolerances of the start pose and is dropped when the error changes sign, so the
+            // speed lag of the approach does not wind it up into an overshoot.
+            if err.signum() != self.last_err[j].signum() {
+                self.integral[j] = 0.0;
+            }
+            self.last_err[j] = err;
+            if err.abs() < 4.0 * self.tol {
+                self.integral[j] = (self.integral[j] + self.ki * dv * dt).clamp(-lim, lim);
+            }
             let fb = self.kv * dv + self.integral[j];
             u[j] = (JOINT_DIRECTION[j] * (ff + fb)).clamp(-self.u_max, self.u_max);
         }

@@ -1,0 +1,193 @@
+//! No heap allocation after construction on the core's hot path: `handle_can`,
+//! `handle_link`, `handle_bus_event`, `tick`, `after_send` — through the lockstep shell, with
+//! the simulated machine, in run, collect (open and closed loop), faulted and reset-to-start.
+//! A counting global allocator counts every allocation of the process while the simulation
+//! steps; the sink does nothing.
+
+mod common;
+
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::cell::Cell;
+
+use common::*;
+use drivers::link::{LinkMessage, ModeRequest};
+use gateway::record::{BusEvent, Mode, Record};
+
+struct Counting;
+
+// Per thread: the test harness runs tests (and allocates) on other threads meanwhile.
+thread_local! {
+    static COUNTING: Cell<bool> = const { Cell::new(false) };
+    static ALLOCS: Cell<u64> = const { Cell::new(0) };
+}
+
+fn count() {
+    if COUNTING.with(Cell::get) {
+        ALLOCS.with(|a| a.set(a.get() + 1));
+    }
+}
+
+// SAFETY: forwards to the system allocator; only counts.
+unsafe impl GlobalAlloc for Counting {
+    unsafe fn alloc(&self, l: Layout) -> *mut u8 {
+        count();
+        // SAFETY: same contract as the caller's.
+        unsafe { System.alloc(l) }
+    }
+    unsafe fn dealloc(&self, p: *mut u8, l: Layout) {
+        // SAFETY: same contract as the caller's.
+        unsafe { System.dealloc(p, l) }
+    }
+    unsafe fn realloc(&self, p: *mut u8, l: Layout, n: usize) -> *mut u8 {
+        count();
+        // SAFETY: same contract as the caller's.
+        unsafe { System.realloc(p, l, n) }
+    }
+}
+
+#[global_allocator]
+static GLOBAL: Counting = Counting;
+
+fn counted(f: impl FnOnce()) -> u64 {
+    ALLOCS.with(|a| a.set(0));
+    COUNTING.with(|c| c.set(true));
+    f();
+    COUNTING.with(|c| c.set(false));
+    ALLOCS.with(Cell::get)
+}
+
+#[test]
+fn the_counter_counts() {
+    let n = counted(|| drop(std::hint::black_box(vec![1u8; 16])));
+    assert_eq!(n, 1);
+}
+
+#[test]
+fn the_core_allocates_nothing_per_tick_in_any_mode() {
+    let cfg = link_cfg();
+    let mut sim = sim_with(&cfg, pid_law(&cfg), true, 1.0);
+    let mut st = Station::new(3);
+    // Datagrams sealed up front (sealing is the station's business, not measured).
+    // (In sequence order: the receiver's replay window only looks 64 back.)
+    let mut goal = st.seal(&LinkMessage::Goal(far_goal()), 1_000_000_000);
+    let mut run = st.seal(&LinkMessage::Mode(ModeRequest::Run), 1_000_000_000);
+    let mut beats: Vec<Vec<u8>> = (0..2000u64)
+        .map(|i| {
+            st.seal(
+                &LinkMessage::Heartbeat { counter: i as u32 },
+                1_000_000_000 + i * 20 * MS,
+            )
+        })
+        .collect();
+    let mut sink = |_: &Record| {};
+    let mut garbage = vec![0u8; 60];
+
+    // Warm-up outside the count: every code path once.
+    let t = sim.now_ns();
+    let (g, out) = sim.gateway_and_outputs();
+    g.handle_link(t, &mut goal, out);
+    g.handle_link(t, &mut run, out);
+    g.handle_link(t, &mut garbage, out);
+    for b in beats.iter_mut().take(200).step_by(5) {
+        let t = sim.now_ns();
+        let (g, out) = sim.gateway_and_outputs();
+        g.handle_link(t, b, out);
+        for _ in 0..5 {
+            sim.step(&mut sink);
+        }
+    }
+    let n = counted(|| {
+        for (i, b) in beats.iter_mut().enumerate().skip(200).take(1300) {
+            if i % 5 == 0 {
+                let t = sim.now_ns();
+                let (g, out) = sim.gateway_and_outputs();
+                g.handle_link(t, b, out);
+                // A dropped datagram now and then (not often enough to trip LinkRejects).
+                if i % 100 == 0 {
+                    g.handle_link(t, &mut garbage, out);
+                }
+            }
+            sim.step(&mut sink);
+        }
+    });
+    assert_eq!(
+        sim.gateway().mode(),
+        Mode::Run,
+        "{:?}",
+        sim.gateway().first_trip()
+    );
+    assert!(sim.gateway().counters().link_accepted > 100);
+    assert_eq!(
+        n, 0,
+        "run mode with the link: {n} allocations over 1300 ticks"
+    );
+    assert!(sim.gateway().counters().link_drops() > 5);
+
+    // Collect mode (alternating open and closed loop is 120 s per phase: run open loop here,
+    // the closed-loop phase is measured below with the PID as the collect tracker).
+    let t = sim.now_ns();
+    sim.gateway_mut().request_mode(t, ModeRequest::Collect);
+    let n = counted(|| {
+        for (i, b) in beats.iter_mut().enumerate().skip(1500).take(400) {
+            if i % 5 == 0 {
+                let t = sim.now_ns();
+                let (g, out) = sim.gateway_and_outputs();
+                g.handle_link(t, b, out);
+            }
+            sim.step(&mut sink);
+        }
+    });
+    assert_eq!(
+        sim.gateway().mode(),
+        Mode::Collect,
+        "{:?}",
+        sim.gateway().first_trip()
+    );
+    assert_eq!(n, 0, "collect mode: {n} allocations");
+
+    // A fault, then faulted ticks, then reset-to-start.
+    let n = counted(|| {
+        let t = sim.now_ns();
+        let (g, out) = sim.gateway_and_outputs();
+        g.handle_bus_event(t, 0, BusEvent::BusOff, out);
+        g.handle_bus_event(t, 0, BusEvent::Restarted, out);
+        for _ in 0..50 {
+            sim.step(&mut sink);
+        }
+        let t = sim.now_ns();
+        sim.gateway_mut().request_mode(t, ModeRequest::Reset);
+        for _ in 0..200 {
+            sim.step(&mut sink);
+        }
+    });
+    assert!(matches!(
+        sim.gateway().mode(),
+        Mode::ResetToStart | Mode::Idle
+    ));
+    assert_eq!(n, 0, "faulted and reset-to-start: {n} allocations");
+}
+
+#[test]
+fn closed_loop_collect_allocates_nothing() {
+    let mut cfg = demo_cfg();
+    cfg.collect.schedule = gateway::config::CollectSchedule::ClosedLoop;
+    let mut sim = sim_with(&cfg, pid_law(&cfg), false, 1.0);
+    let t = sim.now_ns();
+    sim.gateway_mut().request_mode(t, ModeRequest::Collect);
+    let mut sink = |_: &Record| {};
+    for _ in 0..100 {
+        sim.step(&mut sink);
+    }
+    let n = counted(|| {
+        for _ in 0..1000 {
+            sim.step(&mut sink);
+        }
+    });
+    assert_eq!(
+        sim.gateway().mode(),
+        Mode::Collect,
+        "{:?}",
+        sim.gateway().first_trip()
+    );
+    assert_eq!(n, 0, "{n} allocations");
+}
