@@ -649,15 +649,24 @@ impl Gateway {
         ]
     }
 
-    fn start_goal(&mut self, now_ns: u64, goal: Goal) {
+    /// Starts `goal`, unless its path leaves the hard limits: a goal is refused up front
+    /// rather than driven into a trip. `false` when refused (the machine then holds).
+    fn start_goal(&mut self, now_ns: u64, goal: Goal, out: &mut Outputs) -> bool {
         let from = if self.last_estimate.all_valid() {
             self.last_estimate.q
         } else {
             self.hold.target()
         };
+        if !crate::task::path_inside(&goal, from, self.supervisor.limits()) {
+            self.runner = None;
+            self.hold = Segment::hold(now_ns, from);
+            self.refuse(now_ns, Mode::Run, out);
+            return false;
+        }
         self.runner = Some(TaskRunner::new(&self.task_cfg, goal, now_ns, from));
         self.results.clear();
         self.law.as_step().start_task();
+        true
     }
 
     fn refuse(&self, now_ns: u64, requested: Mode, out: &mut Outputs) {
@@ -674,7 +683,7 @@ impl Gateway {
     fn apply_requests(&mut self, now_ns: u64, out: &mut Outputs) {
         if let Some(goal) = self.pending_goal.take() {
             if self.mode == Mode::Run {
-                self.start_goal(now_ns, goal);
+                self.start_goal(now_ns, goal, out);
             } else {
                 // Kept until a run request starts it.
                 self.pending_goal = Some(goal);
@@ -720,7 +729,9 @@ impl Gateway {
                 self.hold = Segment::hold(now_ns, self.last_estimate.q);
                 self.set_mode(now_ns, Mode::Run, out);
                 match self.pending_goal.take() {
-                    Some(g) => self.start_goal(now_ns, g),
+                    Some(g) => {
+                        self.start_goal(now_ns, g, out);
+                    }
                     None => {
                         self.runner = None;
                         self.law.as_step().start_task();

@@ -133,6 +133,44 @@ impl TaskFile {
     }
 }
 
+/// `true` when the straight joint-space path from `from` through every waypoint of `goal`
+/// stays inside `limits` (checked every 0.5° of the largest joint excursion).
+#[must_use]
+pub fn path_inside(goal: &Goal, from: [f64; 3], limits: &crate::safety::limits::Limits) -> bool {
+    let single;
+    let points: &[Waypoint] = match goal {
+        Goal::Joints { q_rad, .. } => {
+            single = [Waypoint {
+                q_rad: *q_rad,
+                max_speed_rad_s: 1.0,
+                marker: Marker::None,
+            }];
+            &single
+        }
+        Goal::Task { .. } => goal.waypoints(),
+    };
+    let mut a = from;
+    for w in points {
+        let b = w.q_rad.map(f64::from);
+        let d = (0..3).map(|j| (b[j] - a[j]).abs()).fold(0.0f64, f64::max);
+        let steps = ((d / (0.5 * DEG)).ceil() as usize).clamp(1, 10_000);
+        for k in 0..=steps {
+            let s = k as f64 / steps as f64;
+            let p = [
+                a[0] + s * (b[0] - a[0]),
+                a[1] + s * (b[1] - a[1]),
+                a[2] + s * (b[2] - a[2]),
+            ];
+            // The start may be slightly outside (noise at a limit): only require no new excess.
+            if k > 0 && !limits.excess(p).is_zero() {
+                return false;
+            }
+        }
+        a = b;
+    }
+    true
+}
+
 /// Something the runner wants done this tick.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum TaskAction {

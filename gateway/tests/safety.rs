@@ -769,3 +769,33 @@ fn output_saturation_and_rate_limit() {
         }
     }
 }
+
+#[test]
+fn goals_outside_the_limits_are_refused_not_driven_into_a_trip() {
+    let cfg = demo_cfg();
+    let mut sim = sim_with(&cfg, pid_law(&cfg), false, 1.0);
+    let mut log = Log::default();
+    // Boom target 60° is past the 48° limit; a straight path through the cab is refused too.
+    let t = sim.now_ns();
+    let goal = drivers::link::Goal::Joints {
+        goal_id: 4,
+        q_rad: [0.0, (60.0 * DEG) as f32, (-100.0 * DEG) as f32],
+    };
+    sim.gateway_mut().set_goal(t, goal);
+    sim.gateway_mut().request_mode(t, ModeRequest::Run);
+    sim.run_for(2.0, &mut log.sink());
+    assert_eq!(sim.gateway().mode(), Mode::Run);
+    assert!(first_trip(&log).is_none());
+    assert!(log.0.iter().any(|r| matches!(r, Record::Safety(s) if matches!(s.event, SafetyEvent::RequestRefused { requested: Mode::Run, .. }))));
+    assert!(!sim.gateway().task_done() && sim.gateway().waypoint_results().is_empty());
+    // The machine holds where it was.
+    let q = sim.gateway().estimate().q;
+    let start = cfg.machine.start_pose_rad();
+    assert!((0..3).all(|j| (q[j] - start[j]).abs() < 2.0 * DEG), "{q:?}");
+    // The shipped task is inside.
+    let t = sim.now_ns();
+    sim.gateway_mut().set_goal(t, task().goal);
+    sim.run_for(0.1, &mut log.sink());
+    assert_eq!(sim.gateway().waypoint_results().len(), 0);
+    assert!(!sim.gateway().task_done());
+}
