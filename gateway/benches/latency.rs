@@ -4,8 +4,12 @@
 //! machine on another thread, for `--seconds` of wall time.
 //!
 //! ```text
-//! cargo bench -p gateway --bench latency -- [--seconds 20] [--rt-priority 80]
+//! cargo bench -p gateway --bench latency -- [--seconds 20] [--rt-priority 80] [--law config|pid|nmpc-random]
 //! ```
+//!
+//! `--law nmpc-random`: the NMPC at the configured dimensions (h, N, j, 30 GD iterations, 10
+//! online loops) with seeded random weights, for its compute time inside the loop before a
+//! model ships; it does not track the task (the supervisor may stop it; the JSON says when).
 //!
 //! One JSON line per result (µs):
 //! - `tick_jitter_us`: timer wake-up minus the tick's scheduled instant.
@@ -63,7 +67,35 @@ fn main() {
     let mut cfg = GatewayConfig::embedded_demo(&configs).expect("embedded demo config");
     cfg.link.enabled = false;
     cfg.logging.enabled = false;
-    let (law, law_name, fallback) = gateway::demo::law_with_fallback(&cfg).expect("control law");
+    let law_arg: String = arg("--law").unwrap_or_else(|| "config".into());
+    let (law, law_name, fallback) = match law_arg.as_str() {
+        "pid" => (
+            gateway::control::ControlLaw::Pid(
+                gateway::control::ControlLaw::pid(&cfg).expect("pid"),
+            ),
+            "pid",
+            None,
+        ),
+        "nmpc-random" => {
+            let m = &cfg.controller.model;
+            let meta = controller::model::ModelMeta::new(
+                m.history_len,
+                m.horizon,
+                m.hidden,
+                cfg.controller.period_ms,
+            );
+            let w = controller::model::SsmpWeights::random(meta, 2024);
+            let nmpc =
+                controller::nmpc::Nmpc::new(&cfg.controller, &w).expect("nmpc from random weights");
+            let law = gateway::control::NmpcLaw::new(nmpc, m.horizon);
+            (
+                gateway::control::ControlLaw::Nmpc(Box::new(law)),
+                "nmpc-random",
+                None,
+            )
+        }
+        _ => gateway::demo::law_with_fallback(&cfg).expect("control law"),
+    };
     let task = gateway::task::TaskFile::load(
         &cfg.resolve_path(cfg.task.file.as_ref().expect("demo task")),
     )
@@ -79,6 +111,9 @@ fn main() {
         stop.clone(),
         Duration::from_micros(500),
         false,
+        // The machine's ECUs do not wait for a busy computer: its thread runs just below
+        // the loop's priority when the loop is real time.
+        rt_priority.map(|p| (p - 1).max(1)),
     )
     .expect("simulated machine");
 

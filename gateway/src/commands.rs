@@ -285,7 +285,14 @@ pub fn run(
                 let (transport, peer) = match &sim {
                     Some(tables) => {
                         let (port, peer) = channel::pair(1024);
-                        let h = channel::spawn_simulated_machine(tables, peer, stop2.clone(), Duration::from_micros(500), false)?;
+                        let h = channel::spawn_simulated_machine(
+                            tables,
+                            peer,
+                            stop2.clone(),
+                            Duration::from_micros(500),
+                            false,
+                            rt_priority.map(|p| (p - 1).max(1)),
+                        )?;
                         (Transport::from_port(CanPort::Channel(port), &cfg2.transport.interface), Some(h))
                     }
                     None => (Transport::open(&cfg2.transport, gw.bus_map())?, None),

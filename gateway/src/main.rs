@@ -157,7 +157,7 @@ fn main() -> ExitCode {
     }
 }
 
-fn load(path: &PathBuf) -> Result<GatewayConfig> {
+fn load(path: &std::path::Path) -> Result<GatewayConfig> {
     GatewayConfig::load(path).with_context(|| format!("loading {}", path.display()))
 }
 

@@ -449,6 +449,20 @@ fn sigkill_mid_run_leaves_a_file_readable_up_to_its_last_second() {
             }
         }
     }
+    // The mcap crate's own linear reader, without the summary or the end magic, agrees.
+    let raw = mcap::io::MessageReader::new_with_options(
+        std::io::BufReader::new(std::fs::File::open(&path).unwrap()),
+        mcap::sans_io::LinearReaderOptions::default().with_skip_end_magic(true),
+    )
+    .take_while(Result::is_ok)
+    .filter_map(Result::ok)
+    .filter(|m| m.channel.topic == "/state")
+    .count() as u64;
+    // (A chunk may close between a tick's /state and its /command: one /state more.)
+    assert!(
+        raw == ticks || raw == ticks + 1,
+        "mcap's linear reader sees {raw} /state messages, the tick reader {ticks} ticks"
+    );
     let e =
         end_error.expect("a killed writer leaves no footer: the reader says the file ends early");
     assert!(e.to_string().contains("log ends early"), "{e}");

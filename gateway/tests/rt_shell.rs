@@ -61,10 +61,11 @@ fn spawn_plant(
     plant_cfg.initial.arm_deg = cfg.machine.start_pose_deg[2];
     let tables = plant::MachineTables {
         plant: plant_cfg,
-        kinematics: cfg.kinematics.clone(),
+        kinematics: cfg.kinematics,
         bus: cfg.bus,
     };
-    channel::spawn_simulated_machine(&tables, peer, stop, Duration::from_micros(500), true).unwrap()
+    channel::spawn_simulated_machine(&tables, peer, stop, Duration::from_micros(500), true, None)
+        .unwrap()
 }
 
 #[test]

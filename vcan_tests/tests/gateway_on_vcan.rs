@@ -30,11 +30,14 @@ use drivers::j1939::Param;
 use drivers::valve::ValveState;
 use drivers::{BusConfig, BusMap, BusMessage, CanFrame, Inclinometer, Joint};
 
-/// A child process killed on drop.
+/// A child process, killed on drop (named for the messages).
 struct Proc(Child, &'static str);
 
 impl Drop for Proc {
     fn drop(&mut self) {
+        if let Ok(None) = self.0.try_wait() {
+            eprintln!("stopping {} (pid {})", self.1, self.0.id());
+        }
         let _ = self.0.kill();
         let _ = self.0.wait();
     }
@@ -169,10 +172,10 @@ impl Watch {
         std::thread::spawn(move || {
             for l in BufReader::new(out).lines() {
                 let Ok(l) = l else { break };
-                if let Ok(v) = serde_json::from_str::<serde_json::Value>(&l) {
-                    if tx.send(v).is_err() {
-                        break;
-                    }
+                if let Ok(v) = serde_json::from_str::<serde_json::Value>(&l)
+                    && tx.send(v).is_err()
+                {
+                    break;
                 }
             }
         });

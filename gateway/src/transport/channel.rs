@@ -103,7 +103,9 @@ pub struct PeerLog {
 /// The simulated machine (`plant::SimulatedMachine`) in real time on its own thread, behind
 /// `peer`: every `step` it advances the physics to the wall clock, sends the frames its
 /// devices emit, and applies the frames the gateway sent. Runs until `stop` is set. With
-/// `record`, every received frame is kept (tests); otherwise only counted.
+/// `record`, every received frame is kept (tests); otherwise only counted. With `rt_priority`
+/// the thread runs at `SCHED_FIFO` (a real machine's ECUs do not wait for a busy computer;
+/// a starved simulation thread would look like dead sensors and trip the gateway).
 ///
 /// # Errors
 /// The machine could not be built from `tables`, or the thread not started.
@@ -113,12 +115,18 @@ pub fn spawn_simulated_machine(
     stop: Arc<AtomicBool>,
     step: Duration,
     record: bool,
+    rt_priority: Option<i32>,
 ) -> Result<JoinHandle<PeerLog>, crate::GatewayError> {
     let mut m = plant::SimulatedMachine::new(tables)
         .map_err(|e| crate::GatewayError::Plant(e.to_string()))?;
     std::thread::Builder::new()
         .name("sim-machine".into())
         .spawn(move || {
+            if let Some(p) = rt_priority
+                && let Err(e) = crate::rt::set_realtime_priority(p)
+            {
+                tracing::warn!("simulated machine thread: {e}");
+            }
             let start = Instant::now();
             let mut log = PeerLog::default();
             if record {
