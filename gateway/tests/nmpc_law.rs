@@ -1,0 +1,75 @@
+//! The NMPC behind the gateway's `ControlLaw` on the simulated machine: a model with random
+//! weights (the shipped one comes from the training pipeline) must run every tick of run mode
+//! inside the supervisor without a controller fault: finite commands on the configured gears,
+//! the horizon prediction and the solver status logged, the online update after the frames.
+
+mod common;
+
+use common::*;
+use controller::model::{ModelMeta, SsmpWeights};
+use controller::nmpc::Nmpc;
+use drivers::link::ModeRequest;
+use gateway::control::{ControlLaw, NmpcLaw};
+use gateway::record::{Mode, Record, StepOutcome};
+
+#[test]
+fn the_nmpc_runs_in_the_loop_with_a_random_model() {
+    let cfg = demo_cfg();
+    let m = &cfg.controller.model;
+    let meta = ModelMeta::new(m.history_len, m.horizon, m.hidden, cfg.controller.period_ms);
+    let w = SsmpWeights::random(meta, 7);
+    let nmpc = Nmpc::new(&cfg.controller, &w).unwrap();
+    let law = ControlLaw::Nmpc(Box::new(NmpcLaw::new(nmpc, m.horizon)));
+    let mut sim = sim_with(&cfg, law, false, 1.0);
+    let mut log = Log::default();
+    let t = sim.now_ns();
+    // A random model does not know the machine; the supervisor does.
+    sim.gateway_mut().set_goal(t, far_goal());
+    sim.gateway_mut().request_mode(t, ModeRequest::Run);
+    sim.run_for(1.0, &mut log.sink());
+    let steps: Vec<_> = log
+        .0
+        .iter()
+        .filter_map(|r| {
+            if let Record::Nmpc(n) = r {
+                Some(*n)
+            } else {
+                None
+            }
+        })
+        .collect();
+    assert!(steps.len() >= 45, "{}", steps.len());
+    for s in &steps {
+        assert!(
+            matches!(
+                s.outcome,
+                StepOutcome::Converged | StepOutcome::IterationLimit
+            ),
+            "{s:?}"
+        );
+        assert_eq!(usize::from(s.horizon), m.horizon);
+        assert!(
+            (1..=cfg.controller.nmpc.max_iterations).contains(&s.iterations),
+            "{s:?}"
+        );
+        assert!(s.cost.is_finite());
+        assert!(s.prediction[..3 * m.horizon].iter().all(|p| p.is_finite()));
+        // Simulated time: the step took no simulated time, whatever the CPU did.
+        assert_eq!(s.solve_ns, 0);
+    }
+    for r in &log.0 {
+        if let Record::Command(c) = r {
+            if !c.safe {
+                assert!(cfg.machine.gears_rpm.contains(&c.u[3]), "{c:?}");
+            }
+        }
+    }
+    // Whatever the random model did, nothing but the supervisor decided about safety: either
+    // still running, or a latched fault with the safe state.
+    let mode = sim.gateway().mode();
+    assert!(mode == Mode::Run || mode == Mode::Faulted, "{mode:?}");
+    if mode == Mode::Faulted {
+        let (_, f) = first_trip(&log).unwrap();
+        assert_ne!(f, gateway::safety::Fault::ControllerFault);
+    }
+}
