@@ -147,13 +147,16 @@ fn run_case(
     sim.run_for(2.0, &mut log.sink());
     assert_eq!(sim.gateway().mode(), Mode::Faulted);
     assert!(sim.gateway().faults().contains(expect));
-    assert_safe_from(
+    // The engine was under TSC1 speed control while moving: exactly the configured number of
+    // release frames (override off), then no TSC1 at all.
+    let releases = assert_safe_from(
         &log,
         &m,
         t_trip,
         PERIOD,
         cfg.safety.tsc1_release_frames as usize,
     );
+    assert_eq!(releases, cfg.safety.tsc1_release_frames as usize);
     // Asking to run is refused while faulted.
     let t = sim.now_ns();
     sim.gateway_mut().request_mode(t, ModeRequest::Run);

@@ -56,13 +56,11 @@ pub enum Fault {
     BusOff = 24,
     /// Reset-to-start did not reach the start pose in `safety.reset.timeout_s`.
     ResetTimeout = 25,
-    /// The operator's stop request (latched like a fault: moving again needs a reset).
-    OperatorStop = 26,
 }
 
 impl Fault {
     /// Every fault, in bit order.
-    pub const ALL: [Fault; 27] = [
+    pub const ALL: [Fault; 26] = [
         Self::BoomSensorTimeout,
         Self::ArmSensorTimeout,
         Self::SwingSensorTimeout,
@@ -89,7 +87,6 @@ impl Fault {
         Self::LinkRejects,
         Self::BusOff,
         Self::ResetTimeout,
-        Self::OperatorStop,
     ];
 
     /// Its bit in [`FaultSet::bits`].
@@ -128,7 +125,6 @@ impl Fault {
             Self::LinkRejects => "link_rejects",
             Self::BusOff => "bus_off",
             Self::ResetTimeout => "reset_timeout",
-            Self::OperatorStop => "operator_stop",
         }
     }
 }

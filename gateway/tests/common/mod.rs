@@ -163,17 +163,23 @@ pub fn tx_after(log: &Log, t_ns: u64) -> Vec<(u64, CanFrame)> {
 /// same tick for a trip found in the tick, the next for one found in an event) is at most one
 /// period later and safe; from it on every valve frame is Block with zero flow, and TSC1 only
 /// appears as release frames (override off), at most `release` of them, then never again.
-pub fn assert_safe_from(log: &Log, map: &BusMap, t_trip: u64, period_ns: u64, release: usize) {
+/// Returns the number of release frames.
+pub fn assert_safe_from(
+    log: &Log,
+    map: &BusMap,
+    t_trip: u64,
+    period_ns: u64,
+    release: usize,
+) -> usize {
     let i_trip = log
         .0
         .iter()
         .position(|r| matches!(r, Record::Safety(s) if s.t_ns == t_trip && matches!(s.event, SafetyEvent::Tripped { .. })))
         .expect("the trip record");
-    let (i_tick, first_tick) = log.0[i_trip..]
+    let first_tick = log.0[i_trip..]
         .iter()
-        .enumerate()
-        .find_map(|(i, r)| match r {
-            Record::Command(c) => Some((i_trip + i, *c)),
+        .find_map(|r| match r {
+            Record::Command(c) => Some(*c),
             _ => None,
         })
         .expect("a tick after the trip");
@@ -183,15 +189,13 @@ pub fn assert_safe_from(log: &Log, map: &BusMap, t_trip: u64, period_ns: u64, re
         first_tick.t_ns - t_trip
     );
     assert!(first_tick.safe, "{first_tick:?}");
-    // The tick's frames are logged before its command record: start at that tick's frames.
-    let i_frames = log.0[..i_tick]
-        .iter()
-        .rposition(|r| !matches!(r, Record::CanTx(c) if c.t_ns == first_tick.t_ns))
-        .map_or(0, |i| i + 1);
+    // Every frame logged after the trip record: the same tick's for a trip found in the tick,
+    // the next tick's for one found in an event.
     let mut tsc1 = 0;
     let mut valves = 0;
-    for r in &log.0[i_frames..] {
+    for r in &log.0[i_trip..] {
         let Record::CanTx(c) = r else { continue };
+        assert!(c.t_ns >= t_trip);
         let (t, f) = (c.t_ns, c.frame);
         match map.classify(&f).unwrap() {
             BusMessage::ValveCommand { command, .. } => {
@@ -209,6 +213,7 @@ pub fn assert_safe_from(log: &Log, map: &BusMap, t_trip: u64, period_ns: u64, re
     }
     assert!(valves >= 3);
     assert!(tsc1 <= release, "{tsc1} TSC1 frames after the trip");
+    tsc1
 }
 
 /// A law that commands constant valves at a gear.
