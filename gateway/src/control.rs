@@ -6,7 +6,7 @@
 //! the costly phase the command does not wait for). [`ControlStep::start_task`] at every new
 //! goal (the paper resets the online model at task start).
 //!
-//! The law's output is untrusted: the gateway times the step with its [`crate::Clock`],
+//! The law's output is untrusted: the gateway times the step with its [`crate::clock::Clock`],
 //! rejects non-finite or out-of-range results and anything over `safety.controller_budget_ms`,
 //! and passes the rest through the supervisor's filter. A wrapper that injects NaN or sleeps
 //! ([`ControlLaw::Custom`]) is how the tests prove a bad controller never reaches a valve.

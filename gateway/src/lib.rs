@@ -15,7 +15,7 @@
 //!   frame plausibility, the model's h-step history.
 //! - [`safety`]: faults, joint limits and Cartesian workspace, the output filter, the periodic
 //!   supervisor checks, reset-to-start.
-//! - [`reference`], [`task`]: goals and waypoint tasks turned into references; task files.
+//! - [`mod@reference`], [`task`]: goals and waypoint tasks turned into references; task files.
 //! - [`collect`]: collect mode's excitation (open-loop sines, closed-loop PID references).
 //! - [`control`]: [`control::ControlLaw`] (NMPC, PID, test wrappers) behind one interface.
 //! - [`clock`], [`outputs`], [`record`]: time sources, the preallocated outputs, log records.

@@ -1,5 +1,5 @@
 //! Fixed-size, `Copy` log records: what the core hands to the IO side's MCAP writer through
-//! [`crate::Outputs::records`]. One variant per MCAP channel (DESIGN.md "Logging"):
+//! [`crate::outputs::Outputs::records`]. One variant per MCAP channel (DESIGN.md "Logging"):
 //!
 //! | record | channel | when |
 //! |---|---|---|

@@ -15,7 +15,7 @@
 //! | Cartesian workspace (FK) | every tick ([`limits`]) | `[workspace]` |
 //! | command freshness | age of the command in the frames | `safety.command_max_age_ms` |
 //! | loop overrun | late ticks in a window | `safety.overrun_tolerance_ms`, `max_overruns`, `overrun_window_ticks` |
-//! | controller output finite and bounded, on time | [`crate::Gateway`] | `safety.controller_budget_ms`, `max_controller_failures` |
+//! | controller output finite and bounded, on time | [`crate::core::Gateway`] | `safety.controller_budget_ms`, `max_controller_failures` |
 //! | remote-link loss | heartbeat age | `safety.link_timeout_ms` |
 //! | forged / replayed datagrams | rejects in a window | `safety.link_rejects_to_trip`, `link_reject_window_ms` |
 //! | bus-off | transport event | – |
