@@ -8,6 +8,10 @@
 //! true q̈ of the hydraulic machine carries pressure oscillations of several hertz that a
 //! 200 ms window is meant to remove, so that comparison isolates what the measurement chain
 //! (offsets, sensor filter and latency, noise, quantisation, frame timing) adds.
+#![allow(
+    clippy::needless_range_loop,
+    reason = "a 3×3 elimination reads clearer indexed"
+)]
 
 /// Quadratic least-squares fit of `(t, y)` (s) evaluated at `t_eval`: `(y, ẏ, ÿ)`.
 fn fit(samples: &[(f64, f64)], t_eval: f64) -> (f64, f64, f64) {

@@ -58,12 +58,23 @@ fn the_nmpc_runs_in_the_loop_with_a_random_model() {
         assert_eq!(s.solve_ns, 0);
     }
     for r in &log.0 {
-        if let Record::Command(c) = r {
-            if !c.safe {
-                assert!(cfg.machine.gears_rpm.contains(&c.u[3]), "{c:?}");
-            }
+        if let Record::Command(c) = r
+            && !c.safe
+        {
+            assert!(cfg.machine.gears_rpm.contains(&c.u[3]), "{c:?}");
         }
     }
+    let mut w: Vec<u64> = sim.tick_wall_ns()[50..].to_vec();
+    w.sort_unstable();
+    eprintln!(
+        "gateway tick with the NMPC (h={}, j={}, N={}): p50 {:.3} ms, p99 {:.3} ms over {} ticks",
+        m.history_len,
+        m.hidden,
+        m.horizon,
+        w[w.len() / 2] as f64 * 1e-6,
+        w[(w.len() - 1) * 99 / 100] as f64 * 1e-6,
+        w.len()
+    );
     // Whatever the random model did, nothing but the supervisor decided about safety: either
     // still running, or a latched fault with the safe state.
     let mode = sim.gateway().mode();

@@ -92,7 +92,7 @@ fn run(events: &[Ev], trip_first: u8) -> Result<(), TestCaseError> {
     let map = BusMap::new(cfg.bus).unwrap();
     let mut sim = sim_with(&cfg, pid_law(&cfg), true, 1.0);
     let mut st = Station::new(5);
-    let mut send = |sim: &mut Simulation, msg: LinkMessage, st: &mut Station, forge: bool| {
+    let send = |sim: &mut Simulation, msg: LinkMessage, st: &mut Station, forge: bool| {
         let t = sim.now_ns();
         let mut d = st.seal(&msg, t);
         if forge {

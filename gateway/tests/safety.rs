@@ -45,11 +45,10 @@ fn edit_slope(
             sensor,
             mut reading,
         }) = m.classify(f)
+            && sensor == which
         {
-            if sensor == which {
-                edit(&mut reading);
-                *f = m.encode_slope(sensor, &reading);
-            }
+            edit(&mut reading);
+            *f = m.encode_slope(sensor, &reading);
         }
         true
     })
@@ -193,15 +192,15 @@ fn run_case(
     }
     // During reset-to-start the valves never exceeded the reset limit.
     for r in &log.0 {
-        if let Record::Command(c) = r {
-            if c.t_ns > t_reset {
-                assert!(
-                    c.u[..3]
-                        .iter()
-                        .all(|u| u.abs() <= cfg.safety.reset.u_max + 1e-9),
-                    "{c:?}"
-                );
-            }
+        if let Record::Command(c) = r
+            && c.t_ns > t_reset
+        {
+            assert!(
+                c.u[..3]
+                    .iter()
+                    .all(|u| u.abs() <= cfg.safety.reset.u_max + 1e-9),
+                "{c:?}"
+            );
         }
     }
     // Idle after re-arming: outputs safe, no motion until asked.
@@ -427,15 +426,16 @@ fn joint_limit_and_workspace() {
         .unwrap();
     let mut prev = f64::INFINITY;
     for r in &log.0 {
-        if let Record::State(s) = r {
-            if s.t_ns >= t_reset && s.mode == Mode::ResetToStart {
-                let x = limits.excess([s.x[0], s.x[1], s.x[2]]).workspace_m;
-                assert!(
-                    x <= prev + cfg.safety.reset.max_violation_growth_m,
-                    "excess grew from {prev} to {x}"
-                );
-                prev = prev.min(x);
-            }
+        if let Record::State(s) = r
+            && s.t_ns >= t_reset
+            && s.mode == Mode::ResetToStart
+        {
+            let x = limits.excess([s.x[0], s.x[1], s.x[2]]).workspace_m;
+            assert!(
+                x <= prev + cfg.safety.reset.max_violation_growth_m,
+                "excess grew from {prev} to {x}"
+            );
+            prev = prev.min(x);
         }
     }
     assert_eq!(prev, 0.0);
