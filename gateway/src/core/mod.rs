@@ -1,0 +1,638 @@
+//! [`Gateway`]: the sans-I/O core. A plain state machine holding the estimator, the
+//! supervisor, the control law, the task and collect logic and the mode; driven by timestamped
+//! events and by [`Gateway::tick`] every control period. Both shells (real time, lockstep
+//! simulation) drive this same object, so the demo, the tests, replay and the vcan runs
+//! exercise one code path.
+//!
+//! # Events
+//! - [`Gateway::handle_can`]: a received frame (with the kernel timestamp if the transport has
+//!   one, on the same time scale as `now_ns`): decoded, plausibility-checked, fed to the
+//!   estimator; a failed check latches its fault at once.
+//! - [`Gateway::handle_bus_event`]: error-passive, bus-off, restarted… Bus-off latches; a
+//!   restart only clears the bus-off *condition*, never the latch.
+//! - [`Gateway::handle_link`]: a supervisory-link datagram: authenticated and replay-checked
+//!   by `drivers::link`, dropped and counted otherwise.
+//! - [`Gateway::request_mode`] / [`Gateway::set_goal`]: the local operator (task file, CLI);
+//!   the same path the link's messages take.
+//! - [`Gateway::tick`]: the control step; [`Gateway::after_send`] once its frames are out.
+//!
+//! # One tick
+//! overrun check → estimate → supervisor checks (liveness, consistency, limits, link, valve
+//! feedback, output/input mismatch) → pending mode requests → the mode's command (controller,
+//! collect excitation or reset-to-start; the controller's result is timed and checked) →
+//! output filter → frames: three valve commands and a TSC1 (or the safe state) → records →
+//! telemetry. Any trip during the tick makes this same tick's frames the safe state.
+//!
+//! # Modes
+//! `Idle` (armed, outputs safe) ↔ `Run` / `Collect` on request; any trip → `Faulted`;
+//! only an operator reset leaves `Faulted`, into `ResetToStart`, which ends in `Idle` at the
+//! start pose with every check passing. Never back into `Run` or `Collect` by itself.
+//! `Stopped`: the operator's stop (outputs safe, no fault; moving again needs a request).
+//!
+//! No allocation after [`Gateway::new`] (tests/alloc_free.rs).
+
+use drivers::busmap::BusMessage;
+use drivers::engine::RollingCounter;
+use drivers::link::{
+    Direction, Goal, LinkKey, LinkMessage, LinkReceiver, LinkSender, ModeRequest, ReceiverLimits,
+    Telemetry,
+};
+use drivers::payload::PayloadCommand;
+use drivers::{BusMap, CanFrame, DecodeError, Joint, LinkError};
+
+use crate::clock::Clock;
+use crate::collect::{CollectCommand, Collector};
+use crate::config::{GatewayConfig, TaskConfig};
+use crate::control::{ControlInput, ControlLaw, ControlOutput, ControlStep};
+use crate::error::GatewayError;
+use crate::estimator::{Estimate, Estimator, History};
+use crate::outputs::{Datagram, Outputs};
+use crate::record::{
+    BusEvent, BusRecord, CanRecord, CommandRecord, CommandSource, LinkDrop, LinkEvent, LinkRecord,
+    MAX_HORIZON, Mode, NmpcRecord, Record, ReferenceRecord, SafetyEvent, SafetyRecord, StateRecord,
+    StepOutcome, TaskEvent, TaskRecord,
+};
+use crate::reference::Segment;
+use crate::safety::reset::{ResetStatus, ResetToStart};
+use crate::safety::{Fault, Latch, OutputFilter, Supervisor, Trip, ValveFeedback};
+use crate::task::{TaskAction, TaskRunner, WaypointResult};
+
+mod modes;
+mod tick;
+
+const MS: u64 = 1_000_000;
+
+/// Construction options that are not configuration.
+pub struct GatewayOptions {
+    /// The supervisory-link key (read from `[link] key_file` by the shell); `None` drops every
+    /// datagram as `Disabled`.
+    pub link_key: Option<LinkKey>,
+    /// Session id of our telemetry (fresh and random at every start: the AEAD nonce is
+    /// session ‖ sequence).
+    pub link_session: u32,
+    /// The PID baseline that tracks collect mode's closed-loop references; `None` runs the
+    /// open-loop phases only.
+    pub collect_pid: Option<Box<dyn ControlStep>>,
+}
+
+impl core::fmt::Debug for GatewayOptions {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        f.debug_struct("GatewayOptions")
+            .field("link_key", &self.link_key)
+            .field("link_session", &self.link_session)
+            .field("collect_pid", &self.collect_pid.is_some())
+            .finish()
+    }
+}
+
+impl Default for GatewayOptions {
+    fn default() -> Self {
+        Self {
+            link_key: None,
+            link_session: 1,
+            collect_pid: None,
+        }
+    }
+}
+
+/// Counters, for telemetry and the summary at exit.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct Counters {
+    /// Ticks run.
+    pub ticks: u64,
+    /// Late ticks (and ticks the shell reported missed).
+    pub overruns: u64,
+    /// Frames received.
+    pub can_rx: u64,
+    /// Frames for other nodes.
+    pub can_rx_foreign: u64,
+    /// Frames that matched a device but did not decode.
+    pub can_rx_malformed: u64,
+    /// Frames that failed a plausibility check.
+    pub can_rx_rejected: u64,
+    /// Frames that carried the gateway's own source address (another master, or loopback).
+    pub can_rx_own_address: u64,
+    /// Frames sent.
+    pub can_tx: u64,
+    /// Datagrams accepted.
+    pub link_accepted: u64,
+    /// Datagrams dropped, by [`LinkDrop`] (tag, replayed, stale, malformed, disabled).
+    pub link_dropped: [u64; 5],
+    /// Telemetry datagrams sealed.
+    pub telemetry_sent: u64,
+    /// Controller steps.
+    pub controller_steps: u64,
+    /// Controller steps whose command was dropped.
+    pub controller_failures: u64,
+    /// Faults latched.
+    pub trips: u64,
+    /// Bus events.
+    pub bus_events: u64,
+    /// Longest tick computation (ns, on the gateway's clock).
+    pub tick_compute_ns_max: u64,
+}
+
+impl Counters {
+    /// Total link drops.
+    #[must_use]
+    pub fn link_drops(&self) -> u64 {
+        self.link_dropped.iter().sum()
+    }
+}
+
+/// The payload state as last commanded.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct Payload {
+    attached: bool,
+    kg: f64,
+}
+
+/// Who asked for the current moving mode.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Origin {
+    Link,
+    Local,
+}
+
+/// The sans-I/O gateway core. See the module docs.
+pub struct Gateway {
+    busmap: BusMap,
+    clock: Clock,
+    period_ns: u64,
+    task_cfg: TaskConfig,
+    machine: crate::config::MachineConfig,
+    reset_cfg: crate::config::ResetConfig,
+    budget_ns: u64,
+    max_failures: u32,
+    cmd_max_age_ns: u64,
+    release_frames: u32,
+    link_enabled: bool,
+    telemetry_period_ns: u64,
+
+    estimator: Estimator,
+    history: History,
+    supervisor: Supervisor,
+    latch: Latch,
+    filter: OutputFilter,
+    law: ControlLaw,
+    law_out: ControlOutput,
+    horizon: usize,
+    r_y: Vec<f32>,
+    r_yd: Vec<f32>,
+    collector: Collector,
+
+    mode: Mode,
+    origin: Origin,
+    pending_mode: Option<(ModeRequest, Origin)>,
+    pending_goal: Option<Goal>,
+    runner: Option<TaskRunner>,
+    hold: Segment,
+    reset: Option<ResetToStart>,
+    results: Vec<WaypointResult>,
+
+    u_sent: [f64; 3],
+    engine_req: Option<f64>,
+    u_prev: [f64; 4],
+    last_cmd: Option<(u64, [f64; 3], f64)>,
+    /// This tick's command is the held previous one.
+    held: bool,
+    failures: u32,
+    tsc1: RollingCounter,
+    release_left: u32,
+    payload: Payload,
+    pending_payload: Option<PayloadCommand>,
+    valve_fb: [Option<ValveFeedback>; 3],
+    last_estimate: Estimate,
+
+    link_rx: Option<LinkReceiver>,
+    link_tx: Option<LinkSender>,
+    last_link_rx_ns: Option<u64>,
+    next_telemetry_ns: u64,
+    link_timed_out: bool,
+
+    learn_pending: bool,
+    counters: Counters,
+}
+
+impl core::fmt::Debug for Gateway {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        f.debug_struct("Gateway")
+            .field("mode", &self.mode)
+            .field("faults", &self.latch.faults())
+            .field("counters", &self.counters)
+            .finish_non_exhaustive()
+    }
+}
+
+fn drop_reason(e: &LinkError) -> LinkDrop {
+    match e {
+        LinkError::Tag => LinkDrop::Tag,
+        LinkError::Replayed(_) => LinkDrop::Replayed,
+        LinkError::Stale { .. } | LinkError::Future { .. } | LinkError::OldSession(_) => {
+            LinkDrop::Stale
+        }
+        _ => LinkDrop::Malformed,
+    }
+}
+
+impl Gateway {
+    /// Builds the core. `cfg` must be validated ([`GatewayConfig::load`] does).
+    ///
+    /// # Errors
+    /// [`GatewayError::Config`] if the bus table is rejected or the law's horizon is not 1..=32.
+    pub fn new(
+        cfg: &GatewayConfig,
+        law: ControlLaw,
+        clock: Clock,
+        opts: GatewayOptions,
+    ) -> Result<Self, GatewayError> {
+        let busmap =
+            BusMap::new(cfg.bus).map_err(|e| crate::error::ConfigError::Table(e.to_string()))?;
+        let mut law = law;
+        let horizon = law.as_step().horizon();
+        if !(1..=MAX_HORIZON).contains(&horizon) {
+            return Err(GatewayError::Controller(format!(
+                "horizon {horizon} outside 1..={MAX_HORIZON}"
+            )));
+        }
+        let period_ns = cfg.period_ns();
+        let history_len = cfg.controller.model.history_len;
+        let limits = ReceiverLimits {
+            max_age_ns: u64::from(cfg.link.max_age_ms) * MS,
+            max_future_ns: u64::from(cfg.link.max_future_ms) * MS,
+        };
+        let (link_rx, link_tx) = match (&opts.link_key, cfg.link.enabled) {
+            (Some(k), true) => (
+                Some(LinkReceiver::new(
+                    k,
+                    cfg.link.suite,
+                    Direction::StationToGateway,
+                    limits,
+                )),
+                Some(LinkSender::new(
+                    k,
+                    cfg.link.suite,
+                    Direction::GatewayToStation,
+                    opts.link_session,
+                )),
+            ),
+            _ => (None, None),
+        };
+        let estimator = Estimator::new(&cfg.sensors, &cfg.machine, &cfg.safety, &cfg.bus);
+        let nan3 = [f64::NAN; 3];
+        Ok(Self {
+            busmap,
+            clock,
+            period_ns,
+            task_cfg: cfg.task.clone(),
+            machine: cfg.machine.clone(),
+            reset_cfg: cfg.safety.reset.clone(),
+            budget_ns: (cfg.safety.controller_budget_ms * 1e6) as u64,
+            max_failures: cfg.safety.max_controller_failures,
+            cmd_max_age_ns: u64::from(cfg.safety.command_max_age_ms) * MS,
+            release_frames: cfg.safety.tsc1_release_frames,
+            link_enabled: cfg.link.enabled,
+            telemetry_period_ns: u64::from(cfg.link.telemetry_period_ms) * MS,
+            estimator,
+            history: History::new(history_len),
+            supervisor: Supervisor::new(cfg),
+            latch: Latch::default(),
+            filter: OutputFilter::new(&cfg.safety, period_ns as f64 * 1e-9),
+            law,
+            law_out: ControlOutput::default(),
+            horizon,
+            r_y: vec![0.0; 3 * horizon],
+            r_yd: vec![0.0; 3 * horizon],
+            collector: Collector::new(cfg, opts.collect_pid),
+            mode: Mode::Idle,
+            origin: Origin::Local,
+            pending_mode: None,
+            pending_goal: None,
+            runner: None,
+            hold: Segment::hold(0, cfg.machine.start_pose_rad()),
+            reset: None,
+            results: Vec::with_capacity(drivers::link::MAX_WAYPOINTS),
+            u_sent: [0.0; 3],
+            engine_req: None,
+            u_prev: [0.0, 0.0, 0.0, f64::NAN],
+            last_cmd: None,
+            held: false,
+            failures: 0,
+            tsc1: RollingCounter::default(),
+            release_left: 0,
+            payload: Payload {
+                attached: false,
+                kg: 0.0,
+            },
+            pending_payload: None,
+            valve_fb: [None; 3],
+            last_estimate: Estimate {
+                q: nan3,
+                qd: nan3,
+                qdd: nan3,
+                valid: [false; 3],
+            },
+            link_rx,
+            link_tx,
+            last_link_rx_ns: None,
+            next_telemetry_ns: 0,
+            link_timed_out: false,
+            learn_pending: false,
+            counters: Counters::default(),
+        })
+    }
+
+    // ----- accessors -----
+
+    /// Current mode.
+    #[must_use]
+    pub const fn mode(&self) -> Mode {
+        self.mode
+    }
+
+    /// Latched faults.
+    #[must_use]
+    pub const fn faults(&self) -> crate::safety::FaultSet {
+        self.latch.faults()
+    }
+
+    /// The first trip since the last reset, with its time.
+    #[must_use]
+    pub const fn first_trip(&self) -> Option<(u64, Trip)> {
+        self.latch.first()
+    }
+
+    /// Counters.
+    #[must_use]
+    pub const fn counters(&self) -> &Counters {
+        &self.counters
+    }
+
+    /// The latest estimate.
+    #[must_use]
+    pub const fn estimate(&self) -> &Estimate {
+        &self.last_estimate
+    }
+
+    /// The valve commands in the last frames.
+    #[must_use]
+    pub const fn u_sent(&self) -> [f64; 3] {
+        self.u_sent
+    }
+
+    /// The engine speed requested in the last TSC1 (`None`: released).
+    #[must_use]
+    pub const fn engine_request(&self) -> Option<f64> {
+        self.engine_req
+    }
+
+    /// The control law's horizon N.
+    #[must_use]
+    pub const fn horizon(&self) -> usize {
+        self.horizon
+    }
+
+    /// The model history.
+    #[must_use]
+    pub const fn history(&self) -> &History {
+        &self.history
+    }
+
+    /// Waypoint results of the current goal.
+    #[must_use]
+    pub fn waypoint_results(&self) -> &[WaypointResult] {
+        &self.results
+    }
+
+    /// The current goal finished (every waypoint done).
+    #[must_use]
+    pub fn task_done(&self) -> bool {
+        self.runner.as_ref().is_some_and(TaskRunner::is_done)
+    }
+
+    /// The frame map.
+    #[must_use]
+    pub const fn bus_map(&self) -> &BusMap {
+        &self.busmap
+    }
+
+    /// The clock.
+    #[must_use]
+    pub const fn clock(&self) -> &Clock {
+        &self.clock
+    }
+
+    /// The safe-state frames (every section Block, TSC1 released) with the next TSC1
+    /// counter: what a shell sends on shutdown.
+    pub fn safe_state_frames(&mut self) -> [CanFrame; 4] {
+        let c = self.tsc1.next_value();
+        self.busmap.safe_state(c)
+    }
+
+    // ----- events -----
+
+    fn record_safety(&self, out: &mut Outputs, now_ns: u64, event: SafetyEvent) {
+        out.push_record(Record::Safety(SafetyRecord {
+            t_ns: now_ns,
+            event,
+            faults: self.latch.faults().bits(),
+        }));
+    }
+
+    fn trip(&mut self, now_ns: u64, t: Trip, out: &mut Outputs) {
+        if self.latch.trip(now_ns, t) {
+            self.counters.trips += 1;
+            self.record_safety(
+                out,
+                now_ns,
+                SafetyEvent::Tripped {
+                    fault: t.fault,
+                    value: t.value,
+                    limit: t.limit,
+                },
+            );
+        }
+        if self.mode != Mode::Faulted {
+            self.set_mode(now_ns, Mode::Faulted, out);
+        }
+    }
+
+    fn set_mode(&mut self, now_ns: u64, to: Mode, out: &mut Outputs) {
+        let from = self.mode;
+        if from == to {
+            return;
+        }
+        self.mode = to;
+        if to != Mode::ResetToStart {
+            self.reset = None;
+        }
+        self.record_safety(out, now_ns, SafetyEvent::ModeChanged { from, to });
+    }
+
+    /// A received CAN frame. `kernel_ts_ns` must be on the same scale as `now_ns` (the shell
+    /// converts the kernel's clock).
+    pub fn handle_can(
+        &mut self,
+        now_ns: u64,
+        bus: u8,
+        frame: &CanFrame,
+        kernel_ts_ns: Option<u64>,
+        out: &mut Outputs,
+    ) {
+        self.counters.can_rx += 1;
+        out.push_record(Record::CanRx(CanRecord {
+            t_ns: now_ns,
+            kernel_ts_ns,
+            bus,
+            frame: *frame,
+        }));
+        let msg = match self.busmap.classify(frame) {
+            Ok(m) => m,
+            Err(DecodeError::NotExtended(_)) => {
+                self.counters.can_rx_foreign += 1;
+                return;
+            }
+            Err(_) => {
+                self.counters.can_rx_malformed += 1;
+                return;
+            }
+        };
+        let verdict = match msg {
+            BusMessage::Slope { sensor, reading } => {
+                self.estimator
+                    .on_slope(sensor, now_ns, kernel_ts_ns, &reading)
+            }
+            BusMessage::Swing(r) => self.estimator.on_swing(now_ns, kernel_ts_ns, &r),
+            BusMessage::Eec1(e) => {
+                self.estimator.on_engine(now_ns, e.engine_speed_rpm);
+                Ok(())
+            }
+            BusMessage::EstimatedFlow { joint, flow } => {
+                let signed = flow.flow_hr_percent.value().map_or_else(
+                    || {
+                        let ext = flow.extend_percent.value().unwrap_or(0.0);
+                        let ret = flow.retract_percent.value().unwrap_or(0.0);
+                        (ext - ret) / 100.0
+                    },
+                    |p| p / 100.0,
+                );
+                self.valve_fb[joint.index()] = Some(ValveFeedback {
+                    t_ns: now_ns,
+                    flow: signed,
+                    error: flow.state == drivers::valve::ValveState::Error,
+                });
+                Ok(())
+            }
+            BusMessage::ValveCommand { .. } | BusMessage::Tsc1(_) | BusMessage::Payload(_) => {
+                // Our own address on the bus: another master, or our frames looped back.
+                self.counters.can_rx_own_address += 1;
+                Ok(())
+            }
+            BusMessage::Foreign(_) => {
+                self.counters.can_rx_foreign += 1;
+                Ok(())
+            }
+        };
+        if let Err(f) = verdict {
+            self.counters.can_rx_rejected += 1;
+            self.trip(now_ns, Trip::new(f.fault, f.value, f.limit), out);
+        }
+    }
+
+    /// A bus event from the transport.
+    pub fn handle_bus_event(&mut self, now_ns: u64, bus: u8, event: BusEvent, out: &mut Outputs) {
+        self.counters.bus_events += 1;
+        out.push_record(Record::Bus(BusRecord {
+            t_ns: now_ns,
+            bus,
+            event,
+        }));
+        match event {
+            BusEvent::BusOff => {
+                if let Some(t) = self.supervisor.bus_state(true) {
+                    self.trip(now_ns, t, out);
+                }
+            }
+            BusEvent::Restarted | BusEvent::ErrorActive => {
+                // The bus is usable again; the latch stays until the operator resets.
+                let _ = self.supervisor.bus_state(false);
+            }
+            BusEvent::ErrorWarning
+            | BusEvent::ErrorPassive
+            | BusEvent::RxOverflow
+            | BusEvent::TxFailed => {}
+        }
+    }
+
+    /// The shell's interval fell behind by `missed` ticks.
+    pub fn handle_missed_ticks(&mut self, now_ns: u64, missed: u32, out: &mut Outputs) {
+        self.counters.overruns += u64::from(missed);
+        if let Some(t) = self.supervisor.missed_ticks(missed) {
+            self.trip(now_ns, t, out);
+        }
+    }
+
+    /// A supervisory-link datagram (decrypted in place when the suite encrypts).
+    pub fn handle_link(&mut self, now_ns: u64, datagram: &mut [u8], out: &mut Outputs) {
+        let len = u16::try_from(datagram.len()).unwrap_or(u16::MAX);
+        let unix_ns = self.clock.unix_ns(now_ns);
+        let Some(rx) = self.link_rx.as_mut() else {
+            self.counters.link_dropped[LinkDrop::Disabled as usize] += 1;
+            out.push_record(Record::Link(LinkRecord {
+                t_ns: now_ns,
+                event: LinkEvent::Dropped {
+                    reason: LinkDrop::Disabled,
+                    len,
+                },
+            }));
+            return;
+        };
+        match rx.open(datagram, unix_ns) {
+            Ok(r) => {
+                self.counters.link_accepted += 1;
+                self.last_link_rx_ns = Some(now_ns);
+                self.link_timed_out = false;
+                out.push_record(Record::Link(LinkRecord {
+                    t_ns: now_ns,
+                    event: LinkEvent::Accepted {
+                        kind: r.msg.kind(),
+                        seq: r.seq,
+                        session: r.session,
+                        age_ns: unix_ns as i64 - r.t_send_ns as i64,
+                    },
+                }));
+                match r.msg {
+                    LinkMessage::Goal(g) => self.goal(now_ns, g),
+                    LinkMessage::Mode(m) => self.pending_mode = Some((m, Origin::Link)),
+                    LinkMessage::Heartbeat { .. } | LinkMessage::Telemetry(_) => {}
+                }
+            }
+            Err(e) => {
+                let reason = drop_reason(&e);
+                self.counters.link_dropped[reason as usize] += 1;
+                out.push_record(Record::Link(LinkRecord {
+                    t_ns: now_ns,
+                    event: LinkEvent::Dropped { reason, len },
+                }));
+                if let Some(t) = self.supervisor.link_reject(now_ns) {
+                    self.trip(now_ns, t, out);
+                }
+            }
+        }
+    }
+
+    /// A mode request from the local operator (CLI, task file). Applied at the next tick.
+    pub fn request_mode(&mut self, _now_ns: u64, request: ModeRequest) {
+        self.pending_mode = Some((request, Origin::Local));
+    }
+
+    /// A goal from the local operator. In `Run` it replaces the current goal at the next tick;
+    /// otherwise it waits for a run request.
+    pub fn set_goal(&mut self, now_ns: u64, goal: Goal) {
+        self.goal(now_ns, goal);
+    }
+
+    fn goal(&mut self, _now_ns: u64, goal: Goal) {
+        self.pending_goal = Some(goal);
+    }
+}

@@ -1,0 +1,169 @@
+//! Mode requests (from the link or the local operator) and goals: what is allowed from which
+//! mode, the operator reset and what blocks it, refusing goals that leave the limits.
+
+use super::*;
+
+impl Gateway {
+    // ----- the tick -----
+
+    pub(super) fn motion_allowed(&self, now_ns: u64) -> bool {
+        self.supervisor
+            .all_alive(now_ns, &self.estimator, self.valve_times())
+            && self.last_estimate.all_valid()
+    }
+
+    pub(super) fn valve_times(&self) -> [Option<u64>; 3] {
+        [
+            self.valve_fb[0].map(|f| f.t_ns),
+            self.valve_fb[1].map(|f| f.t_ns),
+            self.valve_fb[2].map(|f| f.t_ns),
+        ]
+    }
+
+    /// Starts `goal`, unless its path leaves the hard limits: a goal is refused up front
+    /// rather than driven into a trip. `false` when refused (the machine then holds).
+    pub(super) fn start_goal(&mut self, now_ns: u64, goal: Goal, out: &mut Outputs) -> bool {
+        let from = if self.last_estimate.all_valid() {
+            self.last_estimate.q
+        } else {
+            self.hold.target()
+        };
+        if !crate::task::path_inside(&goal, from, self.supervisor.limits()) {
+            self.runner = None;
+            self.hold = Segment::hold(now_ns, from);
+            self.refuse(now_ns, Mode::Run, out);
+            return false;
+        }
+        self.runner = Some(TaskRunner::new(&self.task_cfg, goal, now_ns, from));
+        self.results.clear();
+        self.law.as_step().start_task();
+        true
+    }
+
+    pub(super) fn refuse(&self, now_ns: u64, requested: Mode, out: &mut Outputs) {
+        self.record_safety(
+            out,
+            now_ns,
+            SafetyEvent::RequestRefused {
+                requested,
+                current: self.mode,
+            },
+        );
+    }
+
+    pub(super) fn apply_requests(&mut self, now_ns: u64, out: &mut Outputs) {
+        if let Some(goal) = self.pending_goal.take() {
+            if self.mode == Mode::Run {
+                self.start_goal(now_ns, goal, out);
+            } else {
+                // Kept until a run request starts it.
+                self.pending_goal = Some(goal);
+            }
+        }
+        let Some((req, origin)) = self.pending_mode.take() else {
+            return;
+        };
+        let moving_ok = self.motion_allowed(now_ns);
+        match (req, self.mode) {
+            (ModeRequest::Reset, _) => {
+                self.record_safety(out, now_ns, SafetyEvent::ResetRequested);
+                if let Some(blocking) = self.reset_blocker(now_ns) {
+                    self.record_safety(out, now_ns, SafetyEvent::ResetRejected { blocking });
+                    return;
+                }
+                self.latch.clear();
+                self.supervisor.reset();
+                self.failures = 0;
+                self.runner = None;
+                let x = self.supervisor.limits().excess(self.last_estimate.q);
+                self.reset = Some(ResetToStart::new(&self.reset_cfg, &self.machine, now_ns, x));
+                self.origin = origin;
+                self.set_mode(now_ns, Mode::ResetToStart, out);
+            }
+            (_, Mode::Faulted) => self.refuse(now_ns, requested_mode(req), out),
+            (ModeRequest::Stop, _) => {
+                self.runner = None;
+                self.set_mode(now_ns, Mode::Stopped, out);
+            }
+            (ModeRequest::Idle, _) => {
+                self.runner = None;
+                self.set_mode(now_ns, Mode::Idle, out);
+            }
+            (ModeRequest::Run | ModeRequest::Collect, Mode::ResetToStart) => {
+                self.refuse(now_ns, requested_mode(req), out)
+            }
+            (ModeRequest::Run | ModeRequest::Collect, _) if !moving_ok => {
+                self.refuse(now_ns, requested_mode(req), out)
+            }
+            (ModeRequest::Run, _) => {
+                self.origin = origin;
+                self.hold = Segment::hold(now_ns, self.last_estimate.q);
+                self.set_mode(now_ns, Mode::Run, out);
+                match self.pending_goal.take() {
+                    Some(g) => {
+                        self.start_goal(now_ns, g, out);
+                    }
+                    None => {
+                        self.runner = None;
+                        self.law.as_step().start_task();
+                    }
+                }
+            }
+            (ModeRequest::Collect, _) => {
+                self.origin = origin;
+                self.runner = None;
+                self.collector.start(now_ns);
+                self.set_mode(now_ns, Mode::Collect, out);
+            }
+        }
+    }
+
+    /// A condition that makes a reset pointless (nothing could be driven safely).
+    pub(super) fn reset_blocker(&self, now_ns: u64) -> Option<Fault> {
+        if self.supervisor.bus_off() {
+            return Some(Fault::BusOff);
+        }
+        let s = self.estimator.last_sample_ns();
+        let to = |f| match f {
+            Fault::SwingSensorTimeout => 0,
+            Fault::BoomSensorTimeout => 1,
+            _ => 2,
+        };
+        for f in [
+            Fault::SwingSensorTimeout,
+            Fault::BoomSensorTimeout,
+            Fault::ArmSensorTimeout,
+        ] {
+            if !self.last_estimate.valid[to(f)] || s[to(f)].is_none() {
+                return Some(f);
+            }
+        }
+        if let Some(t) = self
+            .supervisor
+            .liveness(now_ns, &self.estimator, self.valve_times())
+        {
+            return Some(t.fault);
+        }
+        if !self
+            .supervisor
+            .all_alive(now_ns, &self.estimator, self.valve_times())
+        {
+            return Some(if self.estimator.engine_time_ns().is_none() {
+                Fault::EngineTimeout
+            } else {
+                Fault::ValveFeedbackTimeout
+            });
+        }
+        None
+    }
+}
+
+const fn requested_mode(r: ModeRequest) -> Mode {
+    match r {
+        ModeRequest::Idle => Mode::Idle,
+        ModeRequest::Run => Mode::Run,
+        ModeRequest::Collect => Mode::Collect,
+        ModeRequest::Reset => Mode::ResetToStart,
+        ModeRequest::Stop => Mode::Stopped,
+    }
+}
