@@ -68,3 +68,40 @@ fn the_lockstep_shell_is_deterministic() {
     c.plant.as_mut().unwrap().sim.seed += 1;
     assert_ne!(fingerprint(&c, 15.0).0, a.0);
 }
+
+#[test]
+fn a_run_request_at_start_up_waits_for_the_devices_then_expires() {
+    let cfg = demo_cfg();
+    // Requested before the first frame: starts once every device has been heard from.
+    let mut sim = sim_with(&cfg, pid_law(&cfg), false, 0.0);
+    sim.gateway_mut().set_goal(0, task().goal);
+    sim.gateway_mut()
+        .request_mode(0, drivers::link::ModeRequest::Run);
+    sim.run_for(1.0, &mut |_| {});
+    assert_eq!(sim.gateway().mode(), gateway::record::Mode::Run);
+    // With the arm inclinometer silent the request expires after 2 s and is refused.
+    let mut sim = sim_with(&cfg, pid_law(&cfg), false, 0.0);
+    sim.set_rx_filter(Some(Box::new(|_, f| (f.id() & 0xFF) != 0xE3)));
+    sim.gateway_mut()
+        .request_mode(0, drivers::link::ModeRequest::Run);
+    let mut log = Log::default();
+    sim.run_for(3.0, &mut log.sink());
+    assert_eq!(sim.gateway().mode(), gateway::record::Mode::Idle);
+    let refused: Vec<u64> = log
+        .0
+        .iter()
+        .filter_map(|r| match r {
+            Record::Safety(s)
+                if matches!(s.event, gateway::record::SafetyEvent::RequestRefused { .. }) =>
+            {
+                Some(s.t_ns)
+            }
+            _ => None,
+        })
+        .collect();
+    assert_eq!(refused.len(), 1);
+    assert!(
+        refused[0] >= gateway::core::REQUEST_WAIT_NS
+            && refused[0] <= gateway::core::REQUEST_WAIT_NS + 20 * MS
+    );
+}

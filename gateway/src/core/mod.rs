@@ -60,6 +60,10 @@ use crate::task::{TaskAction, TaskRunner, WaypointResult};
 mod modes;
 mod tick;
 
+/// How long a run or collect request waits for the devices to come alive before it is refused
+/// (start-up: the request is made before the first frames arrive).
+pub const REQUEST_WAIT_NS: u64 = 2_000_000_000;
+
 const MS: u64 = 1_000_000;
 
 /// Construction options that are not configuration.
@@ -183,7 +187,8 @@ pub struct Gateway {
 
     mode: Mode,
     origin: Origin,
-    pending_mode: Option<(ModeRequest, Origin)>,
+    /// A mode request, where it came from, and when.
+    pending_mode: Option<(ModeRequest, Origin, u64)>,
     pending_goal: Option<Goal>,
     runner: Option<TaskRunner>,
     hold: Segment,
@@ -603,7 +608,7 @@ impl Gateway {
                 }));
                 match r.msg {
                     LinkMessage::Goal(g) => self.goal(now_ns, g),
-                    LinkMessage::Mode(m) => self.pending_mode = Some((m, Origin::Link)),
+                    LinkMessage::Mode(m) => self.pending_mode = Some((m, Origin::Link, now_ns)),
                     LinkMessage::Heartbeat { .. } | LinkMessage::Telemetry(_) => {}
                 }
             }
@@ -621,9 +626,11 @@ impl Gateway {
         }
     }
 
-    /// A mode request from the local operator (CLI, task file). Applied at the next tick.
-    pub fn request_mode(&mut self, _now_ns: u64, request: ModeRequest) {
-        self.pending_mode = Some((request, Origin::Local));
+    /// A mode request from the local operator (CLI, task file). Applied at the next tick; a
+    /// run or collect request made before every device has been heard from (start-up) waits
+    /// for them up to [`REQUEST_WAIT_NS`], then is refused.
+    pub fn request_mode(&mut self, now_ns: u64, request: ModeRequest) {
+        self.pending_mode = Some((request, Origin::Local, now_ns));
     }
 
     /// A goal from the local operator. In `Run` it replaces the current goal at the next tick;

@@ -60,7 +60,7 @@ impl Gateway {
                 self.pending_goal = Some(goal);
             }
         }
-        let Some((req, origin)) = self.pending_mode.take() else {
+        let Some((req, origin, t_req)) = self.pending_mode.take() else {
             return;
         };
         let moving_ok = self.motion_allowed(now_ns);
@@ -93,7 +93,12 @@ impl Gateway {
                 self.refuse(now_ns, requested_mode(req), out)
             }
             (ModeRequest::Run | ModeRequest::Collect, _) if !moving_ok => {
-                self.refuse(now_ns, requested_mode(req), out)
+                if now_ns.saturating_sub(t_req) < REQUEST_WAIT_NS {
+                    // Start-up: wait for the devices (a later request replaces this one).
+                    self.pending_mode = Some((req, origin, t_req));
+                } else {
+                    self.refuse(now_ns, requested_mode(req), out);
+                }
             }
             (ModeRequest::Run, _) => {
                 self.origin = origin;
