@@ -84,3 +84,41 @@ fn the_nmpc_runs_in_the_loop_with_a_random_model() {
         assert_ne!(f, gateway::safety::Fault::ControllerFault);
     }
 }
+
+#[test]
+fn the_nmpc_history_stays_continuous_through_other_modes() {
+    // Collect mode for a while (the NMPC does not command), then straight to run: the first
+    // step has a full history (observed every tick), so it does not fail.
+    let cfg = demo_cfg();
+    let m = &cfg.controller.model;
+    let meta = ModelMeta::new(m.history_len, m.horizon, m.hidden, cfg.controller.period_ms);
+    let nmpc = Nmpc::new(&cfg.controller, &SsmpWeights::random(meta, 3)).unwrap();
+    let law = ControlLaw::Nmpc(Box::new(NmpcLaw::new(nmpc, m.horizon)));
+    let mut sim = sim_with(&cfg, law, false, 1.0);
+    let t = sim.now_ns();
+    sim.gateway_mut().request_mode(t, ModeRequest::Collect);
+    sim.run_for(2.0, &mut |_| {});
+    assert_eq!(sim.gateway().mode(), Mode::Collect);
+    let t = sim.now_ns();
+    sim.gateway_mut().request_mode(t, ModeRequest::Run);
+    let mut log = Log::default();
+    sim.run_for(0.1, &mut log.sink());
+    let first = log
+        .0
+        .iter()
+        .find_map(|r| {
+            if let Record::Nmpc(n) = r {
+                Some(*n)
+            } else {
+                None
+            }
+        })
+        .expect("a step");
+    assert!(
+        matches!(
+            first.outcome,
+            StepOutcome::Converged | StepOutcome::IterationLimit
+        ),
+        "{first:?}"
+    );
+}

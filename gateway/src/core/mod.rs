@@ -201,6 +201,8 @@ pub struct Gateway {
     last_cmd: Option<(u64, [f64; 3], f64)>,
     /// This tick's command is the held previous one.
     held: bool,
+    /// The run law stepped this tick (else it is given the tick to observe).
+    law_stepped: bool,
     failures: u32,
     tsc1: RollingCounter,
     release_left: u32,
@@ -322,6 +324,7 @@ impl Gateway {
             u_prev: [0.0, 0.0, 0.0, f64::NAN],
             last_cmd: None,
             held: false,
+            law_stepped: false,
             failures: 0,
             tsc1: RollingCounter::default(),
             release_left: 0,

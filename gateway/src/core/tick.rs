@@ -61,6 +61,7 @@ impl Gateway {
             r_yd: &self.r_yd,
         };
         let t0 = self.clock.now_ns();
+        self.law_stepped = true;
         let res = self.law.as_step().step(&input, &mut self.law_out);
         let solve_ns = self.clock.now_ns().saturating_sub(t0);
         self.counters.controller_steps += 1;
@@ -399,6 +400,7 @@ impl Gateway {
         }
 
         self.held = false;
+        self.law_stepped = false;
         let moving = self.moving_command(now_ns, out);
         let raw = match moving {
             Some((u, _, _)) if !self.held => u,
@@ -411,8 +413,9 @@ impl Gateway {
             }
             _ => (None, false, CommandSource::Safe),
         };
-        if cmd.is_none() {
-            // Not commanding: keep the law's history continuous.
+        if !self.law_stepped {
+            // The run law did not step this tick (another mode, or a safe tick): record the
+            // tick with it anyway, so its history is continuous when run mode starts.
             let input = ControlInput {
                 now_ns,
                 x: self.last_estimate.x(),
