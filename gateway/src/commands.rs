@@ -579,3 +579,56 @@ pub fn remote(
         Ok(())
     })
 }
+
+/// `gateway log-info LOG.mcap`: metadata, message counts per channel, and every `/safety`
+/// and `/task` event in order (what happened, when), read linearly so a cut-off log works.
+///
+/// # Errors
+/// The file is not one of this gateway's logs.
+pub fn log_info(path: &Path) -> Result<String, GatewayError> {
+    let mut r = crate::logging::reader::LogReader::open(path)?;
+    let mut counts: BTreeMap<String, u64> = BTreeMap::new();
+    let mut events = String::new();
+    let mut first_t: Option<u64> = None;
+    let mut end = String::new();
+    while let Some(m) = r.next_message() {
+        let m = match m {
+            Ok(m) => m,
+            Err(e) => {
+                end = format!("  (log ends early: {e})\n");
+                break;
+            }
+        };
+        *counts.entry(m.topic.clone()).or_default() += 1;
+        let t = m.body["t_ns"].as_u64().unwrap_or(0);
+        let t0 = *first_t.get_or_insert(t);
+        if m.topic == "/safety" || m.topic == "/task" || m.topic.ends_with("/events") {
+            let mut body = m.body.clone();
+            if let Some(o) = body.as_object_mut() {
+                o.remove("t_ns");
+            }
+            events.push_str(&format!(
+                "  {:>10.3} s  {:<18} {}\n",
+                t.saturating_sub(t0) as f64 * 1e-9,
+                m.topic,
+                body
+            ));
+        }
+    }
+    let mut s = format!("{} ({})\n", path.display(), r.library());
+    for (name, m) in r.metadata() {
+        let keys: Vec<String> = m
+            .iter()
+            .filter(|(k, _)| k.as_str() != "toml")
+            .map(|(k, v)| format!("{k}={v}"))
+            .collect();
+        s.push_str(&format!("  metadata {name}: {}\n", keys.join(" ")));
+    }
+    for (t, n) in &counts {
+        s.push_str(&format!("  {t:<22} {n}\n"));
+    }
+    s.push_str("events (time from the first message):\n");
+    s.push_str(&events);
+    s.push_str(&end);
+    Ok(s)
+}

@@ -63,6 +63,11 @@ enum Cmd {
         #[arg(long)]
         json: bool,
     },
+    /// Summarise a log: metadata, messages per channel, safety and task events in order.
+    LogInfo {
+        /// The MCAP log.
+        log: PathBuf,
+    },
     /// Validate a config file and print what it sets up.
     CheckConfig {
         /// The config TOML.
@@ -212,6 +217,7 @@ fn run(cli: Cli) -> Result<()> {
                 print!("{}", gateway::replay::table(&r, name, fallback.as_deref()));
             }
         }
+        Cmd::LogInfo { log } => print!("{}", commands::log_info(&log)?),
         Cmd::CheckConfig { file } => print!("{}", commands::check_config(&file)?),
         Cmd::Keygen { file } => {
             commands::keygen(&file)?;

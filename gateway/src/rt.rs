@@ -341,6 +341,77 @@ fn on_condition(gw: &mut Gateway, now_ns: u64, c: BusCondition, out: &mut Output
     }
 }
 
+/// Most frames handled between a tick's wake-up and its computation.
+const MAX_FRAMES_BEFORE_TICK: usize = 256;
+
+/// Polls `f` once: its output if it is ready now, `None` otherwise (the future is dropped,
+/// which every receive here tolerates: they are cancel-safe).
+async fn poll_once<F: Future>(f: F) -> Option<F::Output> {
+    let mut f = std::pin::pin!(f);
+    std::future::poll_fn(|cx| match f.as_mut().poll(cx) {
+        std::task::Poll::Ready(v) => std::task::Poll::Ready(Some(v)),
+        std::task::Poll::Pending => std::task::Poll::Ready(None),
+    })
+    .await
+}
+
+/// Receive-side state of the loop.
+#[derive(Debug, Default)]
+struct RxState {
+    /// After a receive error, reads pause until then (no spinning on a dead interface).
+    backoff_until: Option<Instant>,
+    /// The interface-down condition was reported to the core (once per outage).
+    reported_down: bool,
+}
+
+/// One event from the CAN transport into the core.
+fn on_rx(
+    gw: &mut Gateway,
+    io: &mut RtIo,
+    out: &mut Outputs,
+    stats: &mut RtStats,
+    ev: io::Result<Option<RxEvent>>,
+    unix_at_zero: u64,
+    rx: &mut RxState,
+) -> Option<Exit> {
+    let now_ns = gw.clock().now_ns();
+    match ev {
+        Ok(Some(RxEvent::Frame {
+            frame,
+            kernel_ts_ns,
+        })) => {
+            let ts = kernel_ts_ns.map(|t| to_mono(t, unix_at_zero));
+            gw.handle_can(now_ns, 0, &frame, ts, out);
+            if let Some(t) = kernel_ts_ns {
+                let done = gw.clock().unix_ns(gw.clock().now_ns());
+                stats.rx_to_handled.record(done.saturating_sub(t));
+            }
+            rx.reported_down = false;
+        }
+        Ok(Some(RxEvent::ErrorFrame { conditions, .. })) => {
+            for c in conditions.iter() {
+                on_condition(gw, now_ns, c, out);
+            }
+        }
+        Ok(Some(RxEvent::Netlink(c))) => on_condition(gw, now_ns, c, out),
+        Ok(Some(RxEvent::Unsupported)) => {}
+        Ok(None) => return Some(Exit::PeerGone),
+        Err(e) => {
+            stats.rx_errors += 1;
+            // ENETDOWN and friends: the interface is gone; the core latches it as a bus-off
+            // once, and the loop keeps ticking (the safe state goes out as soon as the
+            // interface is back) without spinning on the error.
+            if !rx.reported_down {
+                tracing::warn!(bus = io.transport.name(), error = %e, "CAN receive failed");
+                on_condition(gw, now_ns, BusCondition::Down, out);
+                rx.reported_down = true;
+            }
+            rx.backoff_until = Some(Instant::now() + Duration::from_millis(10));
+        }
+    }
+    None
+}
+
 /// Runs the loop until `shutdown` completes (or an in-process peer disappears), then sends
 /// the safe-state frames. `period_ns` is the control period (`GatewayConfig::period_ns`), `out`
 /// the core's preallocated outputs. Must run inside a tokio
@@ -359,12 +430,11 @@ pub async fn run(
 ) -> Result<Exit, GatewayError> {
     let unix_at_zero = gw.clock().unix_ns(0);
     let mut ticker = Ticker::new(period_ns).map_err(|e| crate::transport::context("timerfd", e))?;
-    let mut rx_backoff_until: Option<Instant> = None;
-    let mut reported_down = false;
+    let mut rx = RxState::default();
     tokio::pin!(shutdown);
 
-    let exit = loop {
-        let rx_ready = rx_backoff_until.is_none_or(|t| Instant::now() >= t);
+    let exit = 'outer: loop {
+        let rx_ready = rx.backoff_until.is_none_or(|t| Instant::now() >= t);
         tokio::select! {
             biased;
             () = &mut shutdown => break Exit::Shutdown,
@@ -375,8 +445,19 @@ pub async fn run(
                     tracing::error!("timerfd read failed: stopping the loop");
                     break Exit::Shutdown;
                 };
-                let now_ns = gw.clock().now_ns();
                 stats.jitter.record(t.woke_ns.saturating_sub(t.scheduled_ns));
+                // Frames that arrived while the loop was away (late wake-up, a slow CPU) are
+                // handled before the tick, so it never judges sensor liveness on a backlog
+                // still in the socket. Bounded: a flood cannot hold the tick back.
+                if rx.backoff_until.is_none() {
+                    for _ in 0..MAX_FRAMES_BEFORE_TICK {
+                        let Some(ev) = poll_once(io.transport.recv()).await else { break };
+                        if let Some(exit) = on_rx(gw, io, out, stats, ev, unix_at_zero, &mut rx) {
+                            break 'outer exit;
+                        }
+                    }
+                }
+                let now_ns = gw.clock().now_ns();
                 if t.missed > 0 {
                     let m = u32::try_from(t.missed).unwrap_or(u32::MAX);
                     stats.missed_ticks += t.missed;
@@ -402,50 +483,18 @@ pub async fn run(
                 drain(out, io, stats);
             }
             ev = io.transport.recv(), if rx_ready => {
-                let now_ns = gw.clock().now_ns();
-                match ev {
-                    Ok(Some(RxEvent::Frame { frame, kernel_ts_ns })) => {
-                        let ts = kernel_ts_ns.map(|t| to_mono(t, unix_at_zero));
-                        gw.handle_can(now_ns, 0, &frame, ts, out);
-                        if let Some(t) = kernel_ts_ns {
-                            let done = gw.clock().unix_ns(gw.clock().now_ns());
-                            stats.rx_to_handled.record(done.saturating_sub(t));
-                        }
-                        reported_down = false;
-                    }
-                    Ok(Some(RxEvent::ErrorFrame { conditions, .. })) => {
-                        for c in conditions.iter() {
-                            on_condition(gw, now_ns, c, out);
-                        }
-                    }
-                    Ok(Some(RxEvent::Netlink(c))) => on_condition(gw, now_ns, c, out),
-                    Ok(Some(RxEvent::Unsupported)) => {}
-                    Ok(None) => break Exit::PeerGone,
-                    Err(e) => {
-                        stats.rx_errors += 1;
-                        // ENETDOWN and friends: the interface is gone; the core latches it as
-                        // a bus-off once, and the loop keeps ticking (the safe state goes out
-                        // as soon as the interface is back) without spinning on the error.
-                        if !reported_down {
-                            tracing::warn!(bus = io.transport.name(), error = %e, "CAN receive failed");
-                            on_condition(gw, now_ns, BusCondition::Down, out);
-                            reported_down = true;
-                        }
-                        rx_backoff_until = Some(Instant::now() + Duration::from_millis(10));
-                    }
-                }
-                if rx_backoff_until.is_some_and(|t| Instant::now() >= t) {
-                    rx_backoff_until = None;
+                if let Some(exit) = on_rx(gw, io, out, stats, ev, unix_at_zero, &mut rx) {
+                    break exit;
                 }
                 drain(out, io, stats);
             }
             () = async {
-                match rx_backoff_until {
+                match rx.backoff_until {
                     Some(t) => tokio::time::sleep_until(t).await,
                     None => std::future::pending().await,
                 }
             } => {
-                rx_backoff_until = None;
+                rx.backoff_until = None;
             }
             accepted = async {
                 match io.link.as_mut() {

@@ -106,7 +106,43 @@ fn plant_config(dir: &Path) -> PathBuf {
     p
 }
 
-/// The gateway's config: the bench file with this test's key, station address and log dir.
+/// Timing thresholds for User-Mode Linux, merged over the bench config there only. UML runs
+/// every process on one ptrace-driven CPU whose kernel is not preemptible by priorities: a
+/// process launch (each `gateway remote`, `cansend`) stalls everything for tens of ms, which
+/// the bench thresholds (50 ms sensor timeouts, 10 ms overrun tolerance, 5 samples in a 100 ms
+/// estimator window) rightly call a fault.
+/// Natively (a host with vcan) the test runs with the bench config unchanged.
+const UML_TIMING: &str = "
+[sensors]
+boom_timeout_ms = 300
+arm_timeout_ms = 300
+swing_timeout_ms = 300
+engine_timeout_ms = 1000
+valve_feedback_timeout_ms = 1500
+velocity_window_ms = 300
+acceleration_window_ms = 400
+min_samples = 3
+
+[safety]
+overrun_tolerance_ms = 200
+max_overruns = 20
+swing_speed_mismatch_deg_s = 60.0
+rate_margin = 4.0
+command_max_age_ms = 300
+link_timeout_ms = 2000
+";
+
+fn in_uml() -> bool {
+    std::env::var("VCAN_TESTS_IN_UML").is_ok()
+}
+
+/// Sensor timeout in force (ms): the bench's, or UML's.
+fn sensor_timeout_ms() -> f64 {
+    if in_uml() { 300.0 } else { 50.0 }
+}
+
+/// The gateway's config: the bench file with this test's key, station address and log dir,
+/// and the PID baseline (deterministic, and independent of whether a trained model ships).
 fn gateway_config(dir: &Path) -> PathBuf {
     let key = dir.join("link.key");
     let st = Command::new(bin("gateway"))
@@ -116,11 +152,12 @@ fn gateway_config(dir: &Path) -> PathBuf {
         .unwrap();
     assert!(st.success(), "gateway keygen");
     let text = format!(
-        "include = \"{}\"\n\n[link]\nenabled = true\nlisten = \"127.0.0.1:47100\"\npeer = \"127.0.0.1:47101\"\nkey_file = \"{}\"\n\n[logging]\nenabled = true\ndir = \"{}\"\n",
+        "include = \"{}\"\n\n[controller]\nmode = \"pid\"\n\n[link]\nenabled = true\nlisten = \"127.0.0.1:47100\"\npeer = \"127.0.0.1:47101\"\nkey_file = \"{}\"\n\n[logging]\nenabled = true\ndir = \"{}\"\n",
         repo().join("configs/bench-vcan.toml").display(),
         key.display(),
         dir.join("logs").display()
     );
+    let text = if in_uml() { text + UML_TIMING } else { text };
     let p = dir.join("gateway.toml");
     std::fs::write(&p, text).unwrap();
     let out = Command::new(bin("gateway"))
@@ -160,7 +197,9 @@ struct Watch {
 
 impl Watch {
     fn start(cfg: &Path) -> Self {
-        let mut c = Command::new(bin("gateway"))
+        let mut c = Command::new("nice")
+            .args(["-n", "-15"])
+            .arg(bin("gateway"))
             .args(["remote", "--config"])
             .arg(cfg)
             .args(["watch", "--json"])
@@ -327,8 +366,14 @@ fn gateway_and_plant_on_vcan0_driven_by_remote_observed_by_candump() {
             .expect("candump (can-utils)"),
         "candump",
     );
+    // The plant stands in for the machine's ECUs, which never wait for a busy computer: it
+    // runs at nice -15, so the launches of `gateway remote` on UML's single slow CPU cannot
+    // starve its sensors into a (correct, but unwanted here) sensor-timeout trip. Not
+    // SCHED_FIFO: its 2 kHz physics under UML would then starve the gateway's loop instead.
     let mut plant = Proc(
-        Command::new(bin("plant"))
+        Command::new("nice")
+            .args(["-n", "-15"])
+            .arg(bin("plant"))
             .arg("--config")
             .arg(&plant_cfg)
             .args(["--can", "vcan0"])
@@ -349,8 +394,11 @@ fn gateway_and_plant_on_vcan0_driven_by_remote_observed_by_candump() {
             .unwrap(),
         "gateway",
     );
+    // The station's heartbeat at the plant's niceness too: it stands for another computer.
     let _beat = Proc(
-        Command::new(bin("gateway"))
+        Command::new("nice")
+            .args(["-n", "-15"])
+            .arg(bin("gateway"))
             .args(["remote", "--config"])
             .arg(&gw_cfg)
             .args(["heartbeat", "--hz", "10"])
@@ -364,6 +412,10 @@ fn gateway_and_plant_on_vcan0_driven_by_remote_observed_by_candump() {
 
     // 1. Armed at the start pose.
     let t_armed = Instant::now();
+    std::thread::sleep(Duration::from_secs(1));
+    if let Some(st) = gateway.0.try_wait().unwrap() {
+        panic!("gateway exited at start ({st}):\n{}", stderr());
+    }
     let v = watch.until(Duration::from_secs(20), "mode idle and no fault", |v| {
         mode_is(v, "idle") && v["faults"] == 0
     });
@@ -519,7 +571,14 @@ fn gateway_and_plant_on_vcan0_driven_by_remote_observed_by_candump() {
     assert!(tsc1 > 0, "candump saw no TSC1");
     // Reaction times, measured on candump's kernel timestamps.
     let react = |from: f64| safe_state_after(&cmds, from).map(|t| (t - from) * 1e-3);
-    let r_inject = react(t_inject).expect("safe state after the injected frame");
+    // From the injected frame itself as candump saw it (cansend's own start-up is not the
+    // gateway's reaction time).
+    let t_bad = dump
+        .iter()
+        .find(|(t, f)| *t >= t_inject && f == &bad_frame)
+        .map(|(t, _)| *t)
+        .expect("candump saw the injected frame");
+    let r_inject = react(t_bad).expect("safe state after the injected frame");
     let r_busoff = react(t_busoff).expect("safe state after bus-off");
     let r_kill = react(t_kill).expect("safe state after the plant died");
     // One tick (20 ms) after the event, plus process start-up of cansend and UML slowness.
@@ -531,10 +590,11 @@ fn gateway_and_plant_on_vcan0_driven_by_remote_observed_by_candump() {
         r_busoff < 150.0,
         "safe state {r_busoff:.1} ms after bus-off"
     );
-    // Sensor timeout 50 ms + one tick, plus UML slowness.
+    // Sensor timeout + one tick, plus UML slowness.
+    let kill_limit = sensor_timeout_ms() + 20.0 + 130.0;
     assert!(
-        r_kill < 200.0,
-        "safe state {r_kill:.1} ms after the plant died"
+        r_kill < kill_limit,
+        "safe state {r_kill:.1} ms after the plant died (limit {kill_limit} ms)"
     );
     assert!(
         moving_after(&cmds, t_rearmed),
@@ -578,7 +638,7 @@ fn gateway_and_plant_on_vcan0_driven_by_remote_observed_by_candump() {
         o,
         "{{\"test\":\"gateway_on_vcan\",\"kernel\":\"{}\",\"in_uml\":{},\"valve_hz\":{hz:.1},\"safe_state_ms_after_bad_frame\":{r_inject:.1},\"safe_state_ms_after_bus_off\":{r_busoff:.1},\"safe_state_ms_after_plant_kill\":{r_kill:.1},\"log_ticks\":{ticks}}}",
         kernel.trim(),
-        std::env::var("VCAN_TESTS_IN_UML").is_ok()
+        in_uml()
     );
     let _ = std::fs::remove_dir_all(&dir);
 }
