@@ -293,6 +293,11 @@ impl Trainer {
         Ok(loss(&self.net.forward(cells, future)?, target)?.to_scalar::<f32>()?)
     }
 
+    /// Changes the Adam learning rate (for a schedule); the moments are kept.
+    pub fn set_learning_rate(&mut self, lr: f64) {
+        self.opt.set_learning_rate(lr);
+    }
+
     /// Adam steps taken.
     #[must_use]
     pub const fn steps(&self) -> u64 {

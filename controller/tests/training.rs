@@ -75,6 +75,7 @@ fn spec(h: usize, n: usize, j: usize) -> OfflineSpec {
         gears_rpm: vec![1150.0, 1450.0, 1750.0],
         dataset: "synthetic".into(),
         notes: "test".into(),
+        init: None,
     }
 }
 

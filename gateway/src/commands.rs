@@ -70,10 +70,20 @@ pub fn start_metadata(
     run.insert("transport".into(), format!("{:?}", cfg.transport.kind));
     run.insert("interface".into(), cfg.transport.interface.clone());
     run.insert("period_ms".into(), cfg.machine.period_ms.to_string());
+    let mut ctl = BTreeMap::new();
+    ctl.insert(
+        "mode".into(),
+        format!("{:?}", cfg.controller.mode).to_lowercase(),
+    );
+    ctl.insert(
+        "model_sha256".into(),
+        crate::demo::model_hash(cfg).unwrap_or_else(|| "none".into()),
+    );
     vec![
         logging::build_metadata(),
         logging::config_metadata(&cfg.source.merged_text, cfg.source.path.as_deref()),
         ("run".into(), run),
+        ("model".into(), ctl),
     ]
 }
 

@@ -47,6 +47,7 @@ pub mod rt;
 pub mod safety;
 pub mod sim;
 pub mod task;
+pub mod training;
 pub mod transport;
 
 pub use error::GatewayError;

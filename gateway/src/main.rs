@@ -63,6 +63,13 @@ enum Cmd {
         #[arg(long)]
         json: bool,
     },
+    /// Collect training data: collect mode against the simulated excavator in lockstep,
+    /// faster than real time, MCAP logs (on a machine: `run` + `remote mode collect`).
+    Collect(gateway::training::cli::CollectArgs),
+    /// Train the SSMP model and the rolled single-step baseline from MCAP logs.
+    Train(gateway::training::cli::TrainArgs),
+    /// Evaluate a model like the paper: ARMSE tables, markdown report, plots.
+    Eval(gateway::training::cli::EvalArgs),
     /// Summarise a log: metadata, messages per channel, safety and task events in order.
     LogInfo {
         /// The MCAP log.
@@ -217,6 +224,14 @@ fn run(cli: Cli) -> Result<()> {
                 print!("{}", gateway::replay::table(&r, name, fallback.as_deref()));
             }
         }
+        Cmd::Collect(a) => print!("{}", gateway::training::cli::run_collect(&a)?),
+        Cmd::Train(a) => {
+            // SAFETY: the process is still single-threaded here (nothing has spawned yet).
+            unsafe { gateway::training::cli::set_threads(a.threads) };
+            let line = std::env::args().collect::<Vec<_>>().join(" ");
+            print!("{}", gateway::training::cli::run_train(&a, &line)?);
+        }
+        Cmd::Eval(a) => print!("{}", gateway::training::cli::run_eval(&a)?),
         Cmd::LogInfo { log } => print!("{}", commands::log_info(&log)?),
         Cmd::CheckConfig { file } => print!("{}", commands::check_config(&file)?),
         Cmd::Keygen { file } => {

@@ -66,7 +66,7 @@ fn tick_records(k: u64, out: &mut Vec<Record>) {
         t_ns: t,
         mode: if k < 5 { Mode::Idle } else { Mode::Run },
         x: [q[0], q[1], q[2], 0.5, 0.0, 0.0, 0.0, 0.0, 0.0],
-        valid: [true, true, k % 7 != 0],
+        valid: [true, true, !k.is_multiple_of(7)],
         u_prev: [0.1, -0.2, 0.3, 1450.0],
         engine_rpm_measured: if k == 0 { f64::NAN } else { 1449.5 },
         grapple_pin_m: [6.0, 0.1, 1.2],
@@ -99,9 +99,18 @@ fn tick_records(k: u64, out: &mut Vec<Record>) {
         t_ns: t,
         source: CommandSource::Controller,
         u_raw: [0.2, -0.1, 0.4],
-        u: [0.2, -0.1, 0.4, if k % 2 == 0 { 1450.0 } else { f64::NAN }],
+        u: [
+            0.2,
+            -0.1,
+            0.4,
+            if k.is_multiple_of(2) {
+                1450.0
+            } else {
+                f64::NAN
+            },
+        ],
         safe: false,
-        limited: k % 3 == 0,
+        limited: k.is_multiple_of(3),
     }));
     for id in [0x0CFE_3027u32, 0x0CFE_3127, 0x0CFE_3227, 0x0C00_0027] {
         out.push(Record::CanTx(CanRecord {
@@ -111,7 +120,7 @@ fn tick_records(k: u64, out: &mut Vec<Record>) {
             frame: CanFrame::new_extended(id, &[0; 8]).unwrap(),
         }));
     }
-    if k % 10 == 0 {
+    if k.is_multiple_of(10) {
         out.push(Record::Safety(SafetyRecord {
             t_ns: t,
             event: SafetyEvent::Tripped {

@@ -166,10 +166,10 @@ fn shell_ticks_at_50_hz_serves_the_link_and_leaves_the_safe_state() {
                 loop {
                     let r = tokio::time::timeout_at(until, s.recv_from(&mut buf)).await;
                     let Ok(Ok((n, _))) = r else { break };
-                    if let Ok(p) = rx.open(&mut buf[..n], unix()) {
-                        if let LinkMessage::Telemetry(t) = p.msg {
-                            telemetry.push((t0.elapsed(), t));
-                        }
+                    if let Ok(p) = rx.open(&mut buf[..n], unix())
+                        && let LinkMessage::Telemetry(t) = p.msg
+                    {
+                        telemetry.push((t0.elapsed(), t));
                     }
                 }
             }

@@ -316,6 +316,10 @@ impl Fittable for StepMlp {
         &self.varmap
     }
 
+    fn set_learning_rate(&mut self, lr: f64) {
+        self.opt.set_learning_rate(lr);
+    }
+
     fn train_step(&mut self, trajs: &[Trajectory], idx: &[Window]) -> Result<f32, Error> {
         let (x, y) = self.batch(trajs, idx)?;
         let l = candle_nn::loss::mse(&self.forward(&x)?, &y)?;

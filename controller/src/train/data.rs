@@ -340,7 +340,9 @@ mod tests {
         assert_eq!(tr.window_ticks(20, 10), 19..30);
         // h = 1 still needs y_{t-1}.
         assert_eq!(tr.window_ticks(1, 1), 1..39);
-        assert!(ramp(30, "b").window_ticks(20, 10).is_empty());
+        // 30 cells hold exactly one window (t = 19, future cells 20..=29); 29 hold none.
+        assert_eq!(ramp(30, "b").window_ticks(20, 10), 19..20);
+        assert!(ramp(29, "b").window_ticks(20, 10).is_empty());
         assert_eq!(windows(&[tr.clone(), ramp(5, "c")], 20, 10).len(), 11);
     }
 

@@ -25,6 +25,9 @@ pub struct FitConfig {
     pub batch: usize,
     /// Adam learning rate (paper: 1e-3).
     pub learning_rate: f64,
+    /// With a value, the rate follows a cosine from `learning_rate` down to this over `steps`
+    /// (`None`: constant, as the paper).
+    pub final_learning_rate: Option<f64>,
     /// Seed of the initialisation and of the batch order.
     pub seed: u64,
     /// Steps between two validation passes.
@@ -48,6 +51,7 @@ impl Default for FitConfig {
             steps: 10_000,
             batch: 256,
             learning_rate: 1e-3,
+            final_learning_rate: None,
             seed: 1,
             eval_every: 250,
             patience: 8,
@@ -76,6 +80,12 @@ impl FitConfig {
         }
         if !(self.learning_rate > 0.0 && self.learning_rate <= 1.0) {
             return bad("learning_rate", &self.learning_rate, "must be in (0, 1]");
+        }
+        if let Some(f) = self.final_learning_rate {
+            let ok = f > 0.0 && f <= self.learning_rate;
+            if !ok {
+                return bad("final_learning_rate", &f, "must be in (0, learning_rate]");
+            }
         }
         if self.eval_every == 0 {
             return bad("eval_every", &self.eval_every, "must be at least 1");
@@ -182,6 +192,8 @@ impl Observer for Silent {}
 pub trait Fittable {
     /// The parameters (snapshots of the best weights are taken from here).
     fn varmap(&self) -> &VarMap;
+    /// Sets the optimiser's learning rate (the schedule calls it before every step).
+    fn set_learning_rate(&mut self, lr: f64);
     /// One Adam step on the windows; returns the loss before the step.
     ///
     /// # Errors
@@ -297,6 +309,11 @@ pub fn fit<M: Fittable>(
         if pos + batch > order.len() {
             shuffle(&mut order, &mut rng);
             pos = 0;
+        }
+        if let Some(lr_end) = cfg.final_learning_rate {
+            let x = step as f64 / cfg.steps as f64;
+            let c = 0.5 * (1.0 + (core::f64::consts::PI * x).cos());
+            model.set_learning_rate(lr_end + (cfg.learning_rate - lr_end) * c);
         }
         let t0 = Instant::now();
         let l = model.train_step(train, &order[pos..pos + batch])?;

@@ -48,6 +48,18 @@ impl SsmpLearner {
         })
     }
 
+    /// Continues from trained weights (their normalisation is kept).
+    ///
+    /// # Errors
+    /// Invalid metadata or a candle error.
+    pub fn from_weights(w: &SsmpWeights, learning_rate: f64) -> Result<Self, Error> {
+        Ok(Self {
+            scaling: Scaling::new(&w.meta),
+            trainer: Trainer::from_weights(w, learning_rate)?,
+            batch: Batch::default(),
+        })
+    }
+
     fn tensors(&self, b: &Batch) -> Result<(Tensor, Tensor, Tensor), Error> {
         let m = &self.trainer.meta;
         let (h, n) = (m.history_len, m.horizon);
@@ -63,6 +75,10 @@ impl SsmpLearner {
 impl Fittable for SsmpLearner {
     fn varmap(&self) -> &VarMap {
         &self.trainer.varmap
+    }
+
+    fn set_learning_rate(&mut self, lr: f64) {
+        self.trainer.set_learning_rate(lr);
     }
 
     fn train_step(&mut self, trajs: &[Trajectory], idx: &[Window]) -> Result<f32, Error> {
@@ -138,6 +154,9 @@ pub struct OfflineSpec {
     pub dataset: String,
     /// Provenance: free text (commit, command line).
     pub notes: String,
+    /// Continue from these weights (their dimensions and normalisation are kept) instead of
+    /// a fresh initialisation.
+    pub init: Option<SsmpWeights>,
 }
 
 /// Fits the normalisation on `train`, trains with `cfg` and returns the best weights (with
@@ -152,12 +171,33 @@ pub fn train_ssmp(
     cfg: &FitConfig,
     obs: &mut dyn Observer,
 ) -> Result<(SsmpWeights, FitReport), Error> {
-    let mut meta = ModelMeta::new(spec.history_len, spec.horizon, spec.hidden, spec.period_ms);
-    fit_normalization(&mut meta, train, &spec.gears_rpm)
-        .map_err(|m| Error::config("train.data", m, "cannot fit the normalisation"))?;
-    meta.provenance.batch = Some(cfg.batch);
-    meta.provenance.seed = Some(cfg.seed);
-    let mut learner = SsmpLearner::new(meta, cfg.seed, cfg.learning_rate)?;
+    let mut learner = match &spec.init {
+        Some(w) => {
+            let m = &w.meta;
+            if (m.history_len, m.horizon, m.hidden, m.period_ms)
+                != (spec.history_len, spec.horizon, spec.hidden, spec.period_ms)
+            {
+                return Err(Error::config(
+                    "train.init",
+                    (m.history_len, m.horizon, m.hidden, m.period_ms),
+                    format!(
+                        "the initial model's (h, N, j, period_ms) differ from the run's {:?}",
+                        (spec.history_len, spec.horizon, spec.hidden, spec.period_ms)
+                    ),
+                ));
+            }
+            SsmpLearner::from_weights(w, cfg.learning_rate)?
+        }
+        None => {
+            let mut meta =
+                ModelMeta::new(spec.history_len, spec.horizon, spec.hidden, spec.period_ms);
+            fit_normalization(&mut meta, train, &spec.gears_rpm)
+                .map_err(|m| Error::config("train.data", m, "cannot fit the normalisation"))?;
+            meta.provenance.batch = Some(cfg.batch);
+            meta.provenance.seed = Some(cfg.seed);
+            SsmpLearner::new(meta, cfg.seed, cfg.learning_rate)?
+        }
+    };
     learner.trainer.meta.provenance.dataset = Some(spec.dataset.clone());
     let (h, n) = (spec.history_len, spec.horizon);
     let (ti, vi) = (windows(train, h, n), windows(val, h, n));
@@ -182,9 +222,11 @@ pub fn train_ssmp(
         .ok()
         .map(|d| d.as_secs());
     p.notes = Some(format!(
-        "{}; lr {}, {} steps run ({}), weights of step {}, {} train / {} validation windows, {:.0} samples/s",
+        "{}; lr {}{}, {} steps run ({}), weights of step {}, {} train / {} validation windows, {:.0} samples/s",
         spec.notes,
         cfg.learning_rate,
+        cfg.final_learning_rate
+            .map_or_else(String::new, |f| format!(" cosine to {f}")),
         report.steps,
         report.stopped.name(),
         report.best_step,

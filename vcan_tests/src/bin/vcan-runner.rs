@@ -37,7 +37,11 @@ fn main() -> Result<()> {
     if args.release {
         bins_build.arg("--release");
     }
-    if !bins_build.status().context("running cargo build --bins")?.success() {
+    if !bins_build
+        .status()
+        .context("running cargo build --bins")?
+        .success()
+    {
         bail!("building the workspace binaries failed");
     }
     let mut build = Command::new(&cargo);
