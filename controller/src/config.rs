@@ -232,6 +232,21 @@ pub enum GearSearch {
     PerGear,
 }
 
+/// How the GD parameterises the valve sequence.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Deserialize, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Blocking {
+    /// One opening per joint and step (paper eq. 8).
+    #[default]
+    None,
+    /// One opening per joint, held over the horizon. A single-shot model trained on smooth
+    /// excitation also learns how the late inputs of a window correlate with its early
+    /// outputs; per-step GD follows those correlations, pushes the late steps against the
+    /// early ones and the mean of the sequence collapses to zero (measured on the shipped
+    /// model: first step +1.0, mean -0.01, swing 0.41 rad short of its target).
+    Hold,
+}
+
 /// `[controller.nmpc]`.
 #[derive(Clone, Debug, PartialEq, Deserialize, Serialize)]
 #[serde(deny_unknown_fields)]
@@ -259,6 +274,10 @@ pub struct NmpcConfig {
     /// Start from the shifted previous solution instead of zero.
     #[serde(default)]
     pub warm_start: bool,
+    /// Move blocking: `"hold"` optimises one opening per joint held over the whole horizon
+    /// (the GD step is the horizon's summed gradient); `"none"` (the paper) one per step.
+    #[serde(default)]
+    pub blocking: Blocking,
     /// Gear selection strategy.
     #[serde(default)]
     pub gear_search: GearSearch,
@@ -651,6 +670,7 @@ impl ControllerConfig {
                 tolerance: 0.0,
                 output: OutputRule::Mean,
                 warm_start: false,
+                blocking: Blocking::None,
                 gear_search: GearSearch::AfterGd,
                 gear_switch_margin: 0.0,
                 valve_min: default_valve_min(),

@@ -76,6 +76,7 @@ fn spec(h: usize, n: usize, j: usize) -> OfflineSpec {
         dataset: "synthetic".into(),
         notes: "test".into(),
         init: None,
+        valve_dead_zone: [0.0; 3],
     }
 }
 

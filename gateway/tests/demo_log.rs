@@ -137,3 +137,27 @@ fn demo_log_reads_back_and_replays_bit_for_bit() {
     );
     let _ = std::fs::remove_dir_all(&out);
 }
+
+/// The acceptance run: the embedded demo as shipped (the NMPC with the model in
+/// `configs/models/`, 1.5 t picked up at the grasp point) reaches every waypoint within
+/// 0.02 rad without a fault, and really ran the NMPC (no fallback to the PID).
+#[test]
+fn demo_with_the_shipped_model_completes_the_task() {
+    let configs = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs");
+    let cfg = GatewayConfig::embedded_demo(&configs).unwrap();
+    assert_eq!(cfg.controller.mode, controller::config::Mode::Nmpc);
+    let out = std::env::temp_dir().join(format!("gw-demo-nmpc-{}", std::process::id()));
+    let r = gateway::demo::run(&cfg, &out).unwrap();
+    let table = gateway::demo::table(&r);
+    assert_eq!(r.controller, "nmpc", "{table}");
+    assert!(r.controller_fallback.is_none(), "{table}");
+    assert!(r.task.completed, "{table}");
+    assert_eq!(r.task.waypoints.len(), 5, "{table}");
+    for w in &r.task.waypoints {
+        assert!(w.final_error_rad <= 0.02, "{table}");
+    }
+    let j: serde_json::Value = serde_json::from_str(&gateway::demo::json(&r)).unwrap();
+    assert_eq!(j["faults"].as_array().map(Vec::len), Some(0), "{table}");
+    println!("{table}");
+    let _ = std::fs::remove_dir_all(&out);
+}

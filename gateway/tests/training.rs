@@ -12,6 +12,7 @@ use std::sync::OnceLock;
 
 use controller::config::Gear;
 use controller::model::{JOINTS, SsmpWeights};
+use controller::train::data::compensate_dead_zone;
 use controller::train::eval::ssmp_armse;
 use controller::train::fit::{FitConfig, Silent};
 use gateway::config::{Compression, GatewayConfig};
@@ -93,6 +94,7 @@ fn options(out: &Path, steps: u64) -> TrainOptions {
         period_ms: c.controller.period_ms,
         command: "test".into(),
         init: None,
+        valve_dead_zone: c.machine.valve_dead_zone.map(|d| d as f32),
     }
 }
 
@@ -147,8 +149,11 @@ fn smoke_collect_train_evaluate() {
 
     // Held-out data (another seed): the trained weights predict it better than the same
     // network and normalisation before training.
-    let ho = generate(&c, "smoke", Gear::Medium, 4242, 20.0, PayloadPlan::None).unwrap();
+    let mut ho = generate(&c, "smoke", Gear::Medium, 4242, 20.0, PayloadPlan::None).unwrap();
     assert!(ho.traj.cells.len() > 900);
+    // Trained on the dead-zone-compensated openings, and says so.
+    assert_eq!(w.meta.valve_dead_zone, [0.2, 0.2, 0.2]);
+    compensate_dead_zone(std::slice::from_mut(&mut ho.traj), w.meta.valve_dead_zone);
     let a = ssmp_armse(&m.ssmp, &ho.traj);
     let untrained = controller::model::Ssmp::new(
         &SsmpWeights::random(w.meta.clone(), 3),

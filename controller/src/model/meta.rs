@@ -54,7 +54,45 @@ pub struct ModelMeta {
     pub output_max: Vec<f32>,
     /// Where the weights came from.
     pub provenance: Provenance,
+    /// Valve dead zone per joint (fraction of the command) that the model's valve inputs are
+    /// compensated for: the model sees the opening `v` ([`valve_to_opening`]), the valve
+    /// driver gets `u` ([`opening_to_valve`]). Zero (the default, and older files): the model
+    /// sees the valve command itself. See the `dead_zone` module docs of `nmpc`.
+    #[serde(default)]
+    pub valve_dead_zone: [f32; JOINTS],
 }
+
+/// Valve command `u` to the dead-zone-compensated opening `v` the model sees:
+/// `v = sign(u) max(0, |u| - d) / (1 - d)`. A command inside the dead zone is no opening.
+#[must_use]
+#[inline]
+pub fn valve_to_opening(u: f32, dead_zone: f32) -> f32 {
+    if dead_zone <= 0.0 {
+        return u;
+    }
+    let m = (u.abs() - dead_zone).max(0.0) / (1.0 - dead_zone);
+    m.copysign(u)
+}
+
+/// Opening `v` to the valve command `u = sign(v) (d + (1 - d) |v|)` (0 for `|v|` below
+/// [`OPENING_EPS`], so that a solution at rest does not hold the spools at the edge of the
+/// dead zone): the inverse of [`valve_to_opening`] outside the dead zone.
+#[must_use]
+#[inline]
+pub fn opening_to_valve(v: f32, dead_zone: f32) -> f32 {
+    if dead_zone <= 0.0 {
+        return v;
+    }
+    if v.abs() < OPENING_EPS {
+        return 0.0;
+    }
+    (dead_zone + (1.0 - dead_zone) * v.abs())
+        .min(1.0)
+        .copysign(v)
+}
+
+/// Openings smaller than this command a closed valve.
+pub const OPENING_EPS: f32 = 1e-3;
 
 /// Training provenance; every field is optional so hand-made or random models can say so.
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
@@ -103,6 +141,7 @@ impl ModelMeta {
             output_min: vec![-0.2; JOINTS * horizon],
             output_max: vec![0.2; JOINTS * horizon],
             provenance: Provenance::default(),
+            valve_dead_zone: [0.0; JOINTS],
         }
     }
 
@@ -142,6 +181,11 @@ impl ModelMeta {
                 return Err(format!(
                     "input_min[{i}]/input_max[{i}]: [{lo}, {hi}], need finite min < max"
                 ));
+            }
+        }
+        for (k, &d) in self.valve_dead_zone.iter().enumerate() {
+            if !(0.0..0.9).contains(&d) {
+                return Err(format!("valve_dead_zone[{k}]: {d}, must be in [0, 0.9)"));
             }
         }
         let n_out = JOINTS * self.horizon;
@@ -211,5 +255,39 @@ mod tests {
         let json = serde_json::to_string(&ModelMeta::new(2, 1, 4, 20)).unwrap();
         let bad = json.replacen("\"hidden\"", "\"hiden\":1,\"hidden\"", 1);
         assert!(serde_json::from_str::<ModelMeta>(&bad).is_err());
+    }
+
+    #[test]
+    fn dead_zone_maps_invert_outside_the_dead_zone() {
+        let d = 0.2;
+        // By hand: u = 0.6 -> v = (0.6 - 0.2) / 0.8 = 0.5; v = -0.25 -> u = -(0.2 + 0.8 * 0.25) = -0.4.
+        assert!((valve_to_opening(0.6, d) - 0.5).abs() < 1e-6);
+        assert!((opening_to_valve(-0.25, d) + 0.4).abs() < 1e-6);
+        // Inside the dead zone there is no opening; no opening commands a closed valve.
+        assert_eq!(valve_to_opening(0.15, d), 0.0);
+        assert_eq!(valve_to_opening(-0.2, d), 0.0);
+        assert_eq!(opening_to_valve(0.0, d), 0.0);
+        assert_eq!(opening_to_valve(OPENING_EPS * 0.5, d), 0.0);
+        assert_eq!(opening_to_valve(1.0, d), 1.0);
+        assert_eq!(opening_to_valve(-1.0, d), -1.0);
+        for i in -100..=100 {
+            let v = i as f32 / 100.0;
+            if v.abs() >= OPENING_EPS {
+                let back = valve_to_opening(opening_to_valve(v, d), d);
+                assert!((back - v).abs() < 1e-6, "{v} -> {back}");
+            }
+            // Zero dead zone: both are the identity.
+            assert_eq!(opening_to_valve(v, 0.0), v);
+            assert_eq!(valve_to_opening(v, 0.0), v);
+        }
+        let mut m = ModelMeta::new(2, 1, 4, 20);
+        m.valve_dead_zone[1] = 0.95;
+        assert!(m.validate().unwrap_err().contains("valve_dead_zone[1]"));
+        // Older metadata without the field loads with no compensation.
+        let json = serde_json::to_string(&ModelMeta::new(2, 1, 4, 20)).unwrap();
+        let old = json.replace(",\"valve_dead_zone\":[0.0,0.0,0.0]", "");
+        assert_ne!(old, json);
+        let m: ModelMeta = serde_json::from_str(&old).unwrap();
+        assert_eq!(m.valve_dead_zone, [0.0; 3]);
     }
 }

@@ -34,6 +34,16 @@
 //! model, which settles within 5 mrad with `step_size = 20`, `error_threshold_rad = 0.02`).
 //! The warm start removes most of that sensitivity (`nmpc-bench --study warm-start`).
 //!
+//! # Dead zone
+//! A closed-centre spool passes no flow until the command leaves its overlap (about 0.2 of
+//! the range): a model of the valve commands is flat there, its gradient is zero, and the GD,
+//! started from zero, never leaves it (the machine stops short of every target). A model
+//! whose metadata names a `valve_dead_zone` is trained on the compensated opening
+//! `v = sign(u) max(0, |u| - d) / (1 - d)` instead, which moves the joint from `v = 0` on;
+//! the NMPC records the applied commands as openings, optimises openings, and commands
+//! `u = sign(v) (d + (1 - d) |v|)`, the dead-zone compensation of a valve driver (and of the
+//! paper's PID baseline).
+//!
 //! # Status and errors
 //! Every solve returns a [`SolveStatus`] (iterations, initial and final cost, converged or
 //! stopped at the iteration limit, gear costs). A non-finite input, prediction, cost, gradient
@@ -52,9 +62,10 @@ use std::path::Path;
 pub use cost::{CostWeights, evaluate as evaluate_cost};
 
 use crate::align::AlignedBuf;
-use crate::config::{ControllerConfig, Gear, GearSearch, OutputRule};
+use crate::config::{Blocking, ControllerConfig, Gear, GearSearch, OutputRule};
 use crate::error::{Error, StepError};
 use crate::kernels::Isa;
+use crate::model::meta::{opening_to_valve, valve_to_opening};
 use crate::model::{CELL_DIM, CELL_PAD, GTape, INPUT_DIM, JOINTS, STATE_DIM, Ssmp, SsmpWeights};
 use crate::online::{HTape, OnlineModel, TrainStatus};
 
@@ -154,6 +165,8 @@ impl History {
 #[derive(Clone, Debug)]
 pub struct Nmpc {
     isa: Isa,
+    /// The model's `valve_dead_zone`: valve commands in, openings inside, commands out.
+    dead_zone: [f32; JOINTS],
     model: Ssmp,
     online: OnlineModel,
     use_h: bool,
@@ -168,6 +181,7 @@ pub struct Nmpc {
     tol: f32,
     output: OutputRule,
     warm_start: bool,
+    blocking: Blocking,
     gear_search: GearSearch,
     margin: f32,
     valve_min: [f32; JOINTS],
@@ -294,6 +308,7 @@ impl Nmpc {
         let nc = &cfg.nmpc;
         Ok(Self {
             isa,
+            dead_zone: w.meta.valve_dead_zone,
             g_tape: GTape::new(&model),
             h_tape: online.tape(),
             ch: z(online.hidden_len()),
@@ -317,6 +332,7 @@ impl Nmpc {
             tol: nc.tolerance,
             output: nc.output,
             warm_start: nc.warm_start,
+            blocking: nc.blocking,
             gear_search: nc.gear_search,
             margin: nc.gear_switch_margin,
             valve_min: nc.valve_min,
@@ -405,7 +421,8 @@ impl Nmpc {
         &self.pred
     }
 
-    /// The optimised input sequence `U_t .. U_{t+N-1}` (`4N`, valves and rpm).
+    /// The optimised input sequence `U_t .. U_{t+N-1}` (`4N`, valves and rpm), the valves as
+    /// the model sees them (openings, when the model compensates a dead zone).
     #[must_use]
     pub fn sequence(&self) -> &[f32] {
         &self.u
@@ -450,6 +467,9 @@ impl Nmpc {
         let mut cell = [0.0; CELL_DIM];
         cell[..STATE_DIM].copy_from_slice(state);
         cell[STATE_DIM..].copy_from_slice(applied);
+        for k in 0..JOINTS {
+            cell[STATE_DIM + k] = valve_to_opening(applied[k], self.dead_zone[k]);
+        }
         let tick = self.hist.ticks;
         let s = self.hist.slot(tick);
         let g4 = 4 * self.jp;
@@ -710,6 +730,15 @@ impl Nmpc {
             }
             let mut max_step = 0.0f32;
             let mut finite = true;
+            if self.blocking == Blocking::Hold {
+                // One parameter per joint: d J / d v = the sum over the steps it is held.
+                for k in 0..JOINTS {
+                    let s: f32 = (0..self.n).map(|i| self.g_u[i * INPUT_DIM + k]).sum();
+                    for i in 0..self.n {
+                        self.g_u[i * INPUT_DIM + k] = s;
+                    }
+                }
+            }
             for i in 0..self.n {
                 for k in 0..JOINTS {
                     let idx = i * INPUT_DIM + k;
@@ -827,6 +856,9 @@ impl Nmpc {
                     (s / self.n as f32).clamp(self.valve_min[k], self.valve_max[k])
                 }
             };
+        }
+        for (k, v) in valves.iter_mut().enumerate() {
+            *v = opening_to_valve(*v, self.dead_zone[k]);
         }
         let engine_rpm = self.gear_rpm[gear.index()];
         for (k, &v) in valves.iter().enumerate() {

@@ -694,3 +694,67 @@ fn closed_loop_on_the_flow_machine_reaches_the_target_and_idles_low() {
         "at rest on the target the engine idles low"
     );
 }
+
+#[test]
+fn dead_zone_model_commands_past_the_overlap_and_reaches_the_target() {
+    // The same flow machine behind closed-centre spools with a 0.2 overlap: it moves by the
+    // opening v = sign(u) max(0, |u| - 0.2) / 0.8. A model trained on openings (metadata
+    // valve_dead_zone = 0.2) is the synthetic model itself; the NMPC must record the applied
+    // commands as openings and command u = sign(v) (0.2 + 0.8 |v|).
+    let n = 10;
+    let step = [0.01f32, 0.01, -0.01];
+    let mut w = crate::model::synthetic::flow_model(n, step);
+    w.meta.valve_dead_zone = [0.2; JOINTS];
+    let mut cfg = ControllerConfig::for_dims(1, n, w.meta.hidden);
+    cfg.online.enabled = false;
+    cfg.nmpc.velocity_weight = [1e-3; JOINTS];
+    cfg.nmpc.step_size = 20.0;
+    cfg.nmpc.error_threshold_rad = 0.02;
+    let mut c = Nmpc::new(&cfg, &w).unwrap();
+    let mut q = [0.0f32; 3];
+    let mut applied = [0.0, 0.0, 0.0, 1150.0];
+    let target = [0.4f32, -0.3, -0.5];
+    let r_pos: Vec<f32> = (0..3 * n).map(|i| target[i % 3]).collect();
+    let r_vel = vec![0.0f32; 3 * n];
+    let mut inside_overlap = 0;
+    for k in 0..400u64 {
+        let input = TickInput {
+            now_ns: k * DT_NS,
+            state: [q[0], q[1], q[2], 0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
+            applied,
+            reference: Reference {
+                position_rad: &r_pos,
+                velocity_rad_s: &r_vel,
+            },
+        };
+        let cmd = match c.step(&input) {
+            Ok(sol) => sol.command,
+            Err(StepError::HistoryNotReady { .. }) => Command {
+                valves: [0.0; 3],
+                engine_rpm: 1150.0,
+                gear: Gear::Low,
+            },
+            Err(e) => panic!("{e}"),
+        };
+        let w_n = (cmd.engine_rpm - 1000.0) / 900.0;
+        for j in 0..3 {
+            let u = cmd.valves[j];
+            // A non-zero command inside the overlap would be a command that moves nothing.
+            if u != 0.0 && u.abs() < 0.2 - 1e-6 {
+                inside_overlap += 1;
+            }
+            let v = crate::model::meta::valve_to_opening(u, 0.2);
+            q[j] += step[j] * ((v + w_n).max(0.0) - (w_n - v).max(0.0));
+        }
+        applied = [cmd.valves[0], cmd.valves[1], cmd.valves[2], cmd.engine_rpm];
+    }
+    assert_eq!(inside_overlap, 0);
+    for j in 0..3 {
+        assert!(
+            (q[j] - target[j]).abs() < 0.005,
+            "joint {j}: {} vs {}",
+            q[j],
+            target[j]
+        );
+    }
+}

@@ -305,6 +305,25 @@ pub fn gather(
     }
 }
 
+/// Rewrites the valve inputs of every cell (indices 9..12) from the logged commands to the
+/// dead-zone-compensated openings a model with `valve_dead_zone = dead_zone` sees
+/// ([`crate::model::meta::valve_to_opening`]). Logs keep the commands as sent; this runs on
+/// the trajectories read from them, before the normalisation is fitted, and again on any data
+/// the model is evaluated on.
+pub fn compensate_dead_zone(trajs: &mut [Trajectory], dead_zone: [f32; JOINTS]) {
+    if dead_zone.iter().all(|d| *d <= 0.0) {
+        return;
+    }
+    for tr in trajs {
+        for c in &mut tr.cells {
+            for k in 0..JOINTS {
+                c[STATE_DIM + k] =
+                    crate::model::meta::valve_to_opening(c[STATE_DIM + k], dead_zone[k]);
+            }
+        }
+    }
+}
+
 /// A seeded in-place shuffle (Fisher-Yates).
 pub fn shuffle<T>(v: &mut [T], rng: &mut SplitMix64) {
     for i in (1..v.len()).rev() {

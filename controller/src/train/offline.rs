@@ -157,6 +157,9 @@ pub struct OfflineSpec {
     /// Continue from these weights (their dimensions and normalisation are kept) instead of
     /// a fresh initialisation.
     pub init: Option<SsmpWeights>,
+    /// Recorded as the model's `valve_dead_zone`: the trajectories' valve inputs must already
+    /// be openings ([`super::data::compensate_dead_zone`]).
+    pub valve_dead_zone: [f32; crate::model::JOINTS],
 }
 
 /// Fits the normalisation on `train`, trains with `cfg` and returns the best weights (with
@@ -199,6 +202,7 @@ pub fn train_ssmp(
         }
     };
     learner.trainer.meta.provenance.dataset = Some(spec.dataset.clone());
+    learner.trainer.meta.valve_dead_zone = spec.valve_dead_zone;
     let (h, n) = (spec.history_len, spec.horizon);
     let (ti, vi) = (windows(train, h, n), windows(val, h, n));
     let report = fit(&mut learner, train, &ti, val, &vi, cfg, obs)?;

@@ -146,6 +146,10 @@ pub struct TrainArgs {
     /// Also train on run-mode ticks (default: collect mode only).
     #[arg(long)]
     pub include_run: bool,
+    /// Train on the valve commands as logged instead of the dead-zone-compensated openings
+    /// (`machine.valve_dead_zone`; see the controller's `nmpc` docs, section Dead zone).
+    #[arg(long)]
+    pub no_dead_zone_compensation: bool,
     /// candle CPU threads (1 measured faster on a loaded 2-core machine).
     #[arg(long, default_value_t = 1)]
     pub threads: usize,
@@ -203,6 +207,11 @@ pub fn run_train(a: &TrainArgs, command: &str) -> Result<String, GatewayError> {
         period_ms: cfg.controller.period_ms,
         command: command.to_string(),
         init: a.resume.clone(),
+        valve_dead_zone: if a.no_dead_zone_compensation {
+            [0.0; 3]
+        } else {
+            cfg.machine.valve_dead_zone.map(|d| d as f32)
+        },
     };
     let mut sb = TrainBar::new("ssmp", a.steps, a.quiet);
     let mut bb = TrainBar::new(

@@ -24,7 +24,7 @@ use controller::config::{Gear, OnlineConfig};
 use controller::kernels::Isa;
 use controller::model::{JOINTS, Ssmp, SsmpWeights};
 use controller::train::baseline::StepMlp;
-use controller::train::data::Trajectory;
+use controller::train::data::{Trajectory, compensate_dead_zone};
 use controller::train::eval::{
     JointArmse, baseline_predictions, horizon_rmse, hybrid_armse, ssmp_predictions,
 };
@@ -392,6 +392,19 @@ pub fn evaluate(
     let wall = std::time::Instant::now();
     let models = load_models(cfg, &opts.model_dir, true)?;
     let (h, n) = (models.weights.meta.history_len, models.weights.meta.horizon);
+    // The held-out data as the model sees it (the logs keep the commands as sent).
+    let dz = models.weights.meta.valve_dead_zone;
+    let generate = |cfg: &GatewayConfig,
+                    label: &str,
+                    gear: Gear,
+                    seed: u64,
+                    duration_s: f64,
+                    payload: PayloadPlan|
+     -> Result<HeldOut, GatewayError> {
+        let mut ho = generate(cfg, label, gear, seed, duration_s, payload)?;
+        compensate_dead_zone(std::slice::from_mut(&mut ho.traj), dz);
+        Ok(ho)
+    };
     std::fs::create_dir_all(&opts.out_dir)
         .map_err(|e| crate::transport::context(opts.out_dir.display(), e))?;
     let mut res = EvalResults::default();
@@ -448,6 +461,13 @@ pub fn evaluate(
             }
             progress(&format!("grid model h={gh} N={gn}"));
             let m = load_models(cfg, &d, false)?;
+            if m.weights.meta.valve_dead_zone != dz {
+                return Err(GatewayError::Controller(format!(
+                    "{}: valve_dead_zone {:?} differs from the evaluated model's {dz:?}",
+                    d.join("ssmp.json").display(),
+                    m.weights.meta.valve_dead_zone
+                )));
+            }
             let mut sum = [0.0; 3];
             for ho in &plain {
                 let a = scored_armse(

@@ -11,7 +11,7 @@
 use std::path::{Path, PathBuf};
 
 use controller::train::baseline::{BaselineSpec, train_baseline};
-use controller::train::data::{Trajectory, split_by_trajectory};
+use controller::train::data::{Trajectory, compensate_dead_zone, split_by_trajectory};
 use controller::train::fit::{FitConfig, FitReport, Observer};
 use controller::train::offline::{OfflineSpec, save_atomic, train_ssmp};
 use serde_json::json;
@@ -50,6 +50,9 @@ pub struct TrainOptions {
     pub command: String,
     /// Continue from the model in this directory (same dimensions; its normalisation is kept).
     pub init: Option<PathBuf>,
+    /// The model's valve inputs are the openings compensated for this dead zone (zero: the
+    /// commands as logged).
+    pub valve_dead_zone: [f32; 3],
 }
 
 /// What `gateway train` did.
@@ -99,7 +102,7 @@ pub fn train(
     let seg =
         ((opts.segment_s / period_s).round() as usize).max(opts.history_len + opts.horizon + 2);
     let min_len = opts.history_len + opts.horizon + 2;
-    let pieces: Vec<Trajectory> = logs
+    let mut pieces: Vec<Trajectory> = logs
         .trajectories
         .iter()
         .flat_map(|t| t.split_every(seg, min_len))
@@ -113,6 +116,7 @@ pub fn train(
             ),
         )));
     }
+    compensate_dead_zone(&mut pieces, opts.valve_dead_zone);
     let (train, val) = split_by_trajectory(pieces, opts.validation_fraction, opts.fit.seed);
     let secs = |v: &[Trajectory]| v.iter().map(|t| t.cells.len()).sum::<usize>() as f64 * period_s;
     let seeds: Vec<String> = logs
@@ -149,6 +153,7 @@ pub fn train(
             ),
             None => None,
         },
+        valve_dead_zone: opts.valve_dead_zone,
     };
     let mut fit = opts.fit.clone();
     if fit.checkpoint_dir.is_none() {
