@@ -77,6 +77,14 @@ fn cycle_times_swing_speed_and_the_reference_table() {
     let boom_raise_cat = stroke_time([0.0, deg(ground), stick_out], 0, 1.0, |o| {
         o.cylinder_stroke_m[0] > s_boom - END_M
     });
+    // The notes' reading of the CAT time (§1: "a 3.1 s boom raise needs ≈ 440 L/min over ~1 m
+    // of stroke"): the last metre of the stroke, from standstill.
+    let boom_raise_1m = stroke_time(
+        [0.0, deg(ph.angle_at_stroke(0, s_boom - 1.0)), stick_out],
+        0,
+        1.0,
+        |o| o.cylinder_stroke_m[0] > s_boom - END_M,
+    );
     let boom_lower_cat = stroke_time([0.0, deg(boom_hi), stick_out], 0, -1.0, |o| o.q[1] < ground);
     let arm_in = stroke_time([0.0, 0.0, deg(arm_hi)], 1, 1.0, |o| {
         o.cylinder_stroke_m[1] > s_arm - END_M
@@ -94,6 +102,11 @@ fn cycle_times_swing_speed_and_the_reference_table() {
         Row {
             name: "boom raise, CAT procedure (tool on ground)",
             sim_s: boom_raise_cat,
+            reference_s: CAT_BOOM_EXTEND,
+        },
+        Row {
+            name: "boom raise, last 1.0 m of stroke (notes §1)",
+            sim_s: boom_raise_1m,
             reference_s: CAT_BOOM_EXTEND,
         },
         Row {
@@ -151,6 +164,9 @@ fn cycle_times_swing_speed_and_the_reference_table() {
         "arm out {arm_out:.2} s"
     );
     assert!(within(rpm, 11.0, 0.1), "swing {rpm:.2} rpm");
+    // Over the last metre it is 3.8 s (+23 %): the raise runs at ~86 % of the pump's
+    // geometric flow (power limit at 1750 rpm); printed in the table, not asserted.
+    assert!(boom_raise_1m < boom_raise_full);
     // Boom raise cannot be a 3.1 s full stroke: 2 × 113 cm² × 1.26 m = 28.5 L in 3.1 s is
     // 550 L/min, beyond the pump (238 cm³/rev × 1750 rpm = 417 L/min). The simulated full
     // stroke must be flow-limited: at most 25 % above what the pump's geometric flow allows.
