@@ -43,8 +43,8 @@
 //! hidden = 64
 //! loops_per_tick = 10
 //! batch = 16
-//! buffer_len = 64
-//! batch_selection = "latest"       # or "random"
+//! buffer_len = 1024               # 20 s of samples at 50 Hz
+//! batch_selection = "random"       # or "latest"
 //! init_scale = 0.01
 //! seed = 1
 //!
@@ -303,14 +303,21 @@ const fn default_valve_max() -> [f32; JOINTS] {
 }
 
 /// How the mini-batch is drawn from the sample ring.
+///
+/// The default is [`Self::Random`]: on the shipped model under a 1.5 t payload, the newest 16
+/// samples (0.32 s of one motion) make H chase the most recent residual, which at a lag of
+/// `N` ticks no longer holds, and the hybrid ARMSE is 1 to 18 % worse than the offline one;
+/// random batches from a 20 s ring make it better (see the `online` module docs).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Deserialize, Serialize)]
 #[serde(rename_all = "snake_case")]
 pub enum BatchSelection {
-    /// The newest `batch` samples, the same batch for every loop of a tick (paper eq. 6);
-    /// enables the Gram-matrix update of the first layer (see `online` module docs).
-    #[default]
+    /// The newest `batch` samples, the same batch for every loop of a tick (the literal sum
+    /// of paper eq. 6); enables the Gram-matrix update of the first layer (see `online`
+    /// module docs).
     Latest,
-    /// `batch` samples drawn uniformly from the ring, afresh for every loop.
+    /// `batch` samples drawn uniformly (with replacement) from the ring, afresh for every
+    /// loop: stochastic gradient descent on the whole ring.
+    #[default]
     Random,
 }
 
@@ -335,7 +342,7 @@ pub struct OnlineConfig {
     /// Mini-batch size `B`.
     #[serde(default = "default_batch")]
     pub batch: usize,
-    /// Capacity of the sample ring.
+    /// Capacity of the sample ring (samples, one per tick; default 1024 = 20 s at 50 Hz).
     #[serde(default = "default_buffer")]
     pub buffer_len: usize,
     /// Latest or random batches.
@@ -363,7 +370,7 @@ const fn default_batch() -> usize {
     16
 }
 const fn default_buffer() -> usize {
-    64
+    1024
 }
 const fn default_init_scale() -> f32 {
     0.01
@@ -384,7 +391,7 @@ impl OnlineConfig {
             loops_per_tick: default_loops(),
             batch: default_batch(),
             buffer_len: default_buffer(),
-            batch_selection: BatchSelection::Latest,
+            batch_selection: BatchSelection::Random,
             init_scale: default_init_scale(),
             seed: default_seed(),
         }
@@ -724,6 +731,8 @@ learning_rate = 0.01
         assert_eq!(c.nmpc.max_iterations, 30);
         assert_eq!(c.online.loops_per_tick, 10);
         assert_eq!(c.online.batch, 16);
+        assert_eq!(c.online.buffer_len, 1024);
+        assert_eq!(c.online.batch_selection, BatchSelection::Random);
         assert_eq!(c.gears.rpm, [1150.0, 1450.0, 1750.0]);
         assert_eq!(c.online.bias_rate(), 0.01);
         assert_eq!(
@@ -753,7 +762,10 @@ learning_rate = 0.01
             .unwrap_err()
             .to_string();
         assert!(e.contains("controller.pid"), "{e}");
-        let doc = DOC.replace("learning_rate = 0.01", "learning_rate = 0.01\nbatch = 100");
+        let doc = DOC.replace(
+            "learning_rate = 0.01",
+            "learning_rate = 0.01\nbatch = 100\nbuffer_len = 64",
+        );
         let e = from_toml(&doc).unwrap_err().to_string();
         assert!(e.contains("controller.online.buffer_len"), "{e}");
     }

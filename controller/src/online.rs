@@ -21,6 +21,17 @@
 //! 7.7 instead of 18 MFLOP per tick at the paper's sizes. [`BatchSelection::Random`] redraws
 //! the batch every loop and takes the direct route.
 //!
+//! # Why random batches from a long ring (measured)
+//! With the shipped model (h 20, N 10, j 128) on the held-out 1.5 t trajectories of `gateway
+//! eval`, G's error under load is not an offset: a constant correction fitted in hindsight on
+//! the whole trajectory lowers the ARMSE by 0 to 2 % (arm mean signed error at step N
+//! +2.5e-3 rad against an RMS of 6.4e-3 at medium gear); it depends on the motion (direction
+//! and size of the openings). Adding the residual of tick `t - N` to G is 9 to 59 % worse than
+//! G, the mean of the newest 16 residuals 4 to 29 % worse: recent residuals do not predict
+//! the next horizon. [`BatchSelection::Latest`] fits H to exactly those 16 samples and was 1
+//! to 18 % worse than offline; [`BatchSelection::Random`] from a 1024-sample ring (20 s) makes
+//! H learn the input dependence over many motions instead.
+//!
 //! # Safety net
 //! After training, every weight must be finite and below `1e6` in magnitude; otherwise the
 //! model is reset to its initial weights (the NMPC falls back to the offline model) and the

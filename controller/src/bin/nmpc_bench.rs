@@ -11,7 +11,8 @@
 //! dense-equivalent FLOP count of each phase and the GFLOP/s at the median. Phases: `predict`
 //! = [`Nmpc::prepare`] (new cell, LSTM over h cells, history terms of G and H, the residual
 //! sample's G forward); `nmpc` = [`Nmpc::solve`] (30 GD iterations, gear costs, command);
-//! `online` = [`Nmpc::learn`] (10 SGD loops, batch 16); `tick` = all three.
+//! `online` = [`Nmpc::learn`] (10 SGD loops, batch 16, the configured batch selection: random
+//! by default); `tick` = all three.
 //!
 //! `--study warm-start` instead compares cold and warm starts on identical problems: the
 //! random h=20 j=128 N=10 model on a synthetic trajectory, and the synthetic flow model
@@ -20,7 +21,7 @@
 use std::time::Instant;
 
 use anyhow::{Context, Result, bail};
-use controller::config::{ControllerConfig, SimdChoice};
+use controller::config::{BatchSelection, ControllerConfig, SimdChoice};
 use controller::model::{ModelMeta, SsmpWeights};
 use controller::nmpc::{Nmpc, Reference, TickInput};
 use controller::rng::SplitMix64;
@@ -98,8 +99,15 @@ fn flops(h: usize, j: usize, n: usize, cfg: &ControllerConfig) -> (f64, f64, f64
     // Forward and backward of G and H per iteration, the final forward, two gear evaluations.
     let nmpc = iters * 2.0 * (g_fwd + h_fwd) + 3.0 * (g_fwd + h_fwd);
     let inp = nu + nh;
-    let per_loop = 3.0 * 2.0 * hid * hid * b + 3.0 * 2.0 * no * hid * b + 2.0 * hid * b * b;
-    let online = 2.0 * b * b * inp + 2.0 * 2.0 * hid * inp * b + loops * per_loop;
+    let upper = 3.0 * 2.0 * hid * hid * b + 3.0 * 2.0 * no * hid * b;
+    let online = match cfg.online.batch_selection {
+        // Gram matrix, first layer once, Z1 through the Gram matrix per loop, W1 update once.
+        BatchSelection::Latest => {
+            2.0 * b * b * inp + 2.0 * 2.0 * hid * inp * b + loops * (upper + 2.0 * hid * b * b)
+        }
+        // A new batch per loop: first layer and its update every loop.
+        BatchSelection::Random => loops * (upper + 2.0 * 2.0 * hid * inp * b),
+    };
     (predict, online, nmpc)
 }
 

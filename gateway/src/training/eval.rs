@@ -12,7 +12,9 @@
 //! 1. "ARMSE of Prediction": SSMP (h, N of the model) against the rolled single-step MLP
 //!    trained on the same data, two trajectories per gear;
 //! 2. "ARMSE with Different Parameters": every model of a grid directory (`h{h}-N{N}/`);
-//! 3. "ARMSE of Hybrid Prediction": offline against offline + online under the payload;
+//! 3. "ARMSE of Hybrid Prediction": offline against offline + online under the payload, and
+//!    how systematic G's error there is ([`Mismatch`]: mean against RMS error, and what a
+//!    constant correction fitted in hindsight would gain);
 //! 4. "Percentage Decrease … with Different Hyperparameters": the online model's loops × rate;
 //! 5. plots: a predicted horizon against the actual trajectory, and RMSE over time across a
 //!    payload step (attached, then released).
@@ -346,6 +348,55 @@ pub fn load_models(
     })
 }
 
+/// How systematic G's error under the payload is (per joint).
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct Mismatch {
+    /// Mean of `actual - predicted` at horizon step N (rad).
+    pub mean_n: [f64; 3],
+    /// RMS of `actual - predicted` at horizon step N (rad).
+    pub rms_n: [f64; 3],
+    /// ARMSE decrease (%) of G plus its mean error per output: what a constant offset, the
+    /// simplest thing H could learn, would give with hindsight.
+    pub offset_decrease: [f64; 3],
+}
+
+/// [`Mismatch`] of G on `ho` (scored ticks).
+#[must_use]
+pub fn mismatch(model: &Ssmp, ho: &HeldOut) -> Mismatch {
+    let n = model.horizon;
+    let preds = ssmp_predictions(model, &ho.traj);
+    let scored = |t: usize| ho.scored.get(t).copied().unwrap_or(false);
+    let mut mean = vec![0.0f64; JOINTS * n];
+    let mut sq = [0.0f64; JOINTS];
+    let mut cnt = 0.0f64;
+    for (t, p) in preds.iter().filter(|(t, _)| scored(*t)) {
+        for (i, m) in mean.iter_mut().enumerate() {
+            let err = f64::from(ho.traj.q(t + 1 + i / JOINTS)[i % JOINTS] - p[i]);
+            *m += err;
+            if i / JOINTS == n - 1 {
+                sq[i % JOINTS] += err * err;
+            }
+        }
+        cnt += 1.0;
+    }
+    let cnt = cnt.max(1.0);
+    mean.iter_mut().for_each(|m| *m /= cnt);
+    let corrected: Vec<(usize, Vec<f32>)> = preds
+        .iter()
+        .map(|(t, p)| {
+            let q: Vec<f32> = p.iter().zip(&mean).map(|(v, m)| v + *m as f32).collect();
+            (*t, q)
+        })
+        .collect();
+    let off = scored_armse(&series_of(&preds, &ho.traj, n), &ho.scored);
+    let cor = scored_armse(&series_of(&corrected, &ho.traj, n), &ho.scored);
+    Mismatch {
+        mean_n: [0, 1, 2].map(|j| mean[(n - 1) * JOINTS + j]),
+        rms_n: sq.map(|v| (v / cnt).sqrt()),
+        offset_decrease: [0, 1, 2].map(|j| 100.0 * (1.0 - cor[j] / off[j])),
+    }
+}
+
 /// Everything `gateway eval` measured.
 #[derive(Debug, Clone, Default)]
 pub struct EvalResults {
@@ -357,6 +408,10 @@ pub struct EvalResults {
     pub hybrid: Vec<(String, [f64; 3], [f64; 3])>,
     /// Percentage decrease of the arm ARMSE, rows loops, columns rates.
     pub online: Vec<Vec<f64>>,
+    /// Under the payload, per gear: G's mean signed error (actual minus predicted) at step N,
+    /// its RMS at step N, and the ARMSE decrease of the best constant correction (the mean
+    /// error per output over the scored ticks, fitted in hindsight), per joint.
+    pub mismatch: Vec<(String, Mismatch)>,
     /// PNG files written.
     pub plots: Vec<PathBuf>,
     /// Whether the plots have labels.
@@ -506,6 +561,8 @@ pub fn evaluate(
             ho.traj.cells.len(),
             ho.scored.iter().filter(|s| **s).count(),
         ));
+        res.mismatch
+            .push((ho.label.clone(), mismatch(&models.ssmp, ho)));
         let r = hybrid_armse(&models.ssmp, &base_online, &ho.traj, isa);
         res.hybrid.push((
             GEAR_NAMES[Gear::ALL.iter().position(|g| *g == ho.gear).unwrap_or(0)].to_string(),
@@ -855,6 +912,32 @@ pub fn markdown(res: &EvalResults, m: &SsmpWeights, opts: &EvalOptions) -> Strin
             pd(2)
         );
     }
+    if !res.mismatch.is_empty() {
+        let _ = writeln!(
+            s,
+            "\nHow systematic the offline model's error under the payload is (actual minus predicted, rad; the last column is the decrease a constant correction fitted in hindsight would give: if it is small, the mismatch depends on the motion and H must learn that dependence online):\n"
+        );
+        let _ = writeln!(
+            s,
+            "| trajectory | mean error at step N swing / boom / arm | RMS at step N | constant-correction decrease |"
+        );
+        let _ = writeln!(s, "|---|---|---|---|");
+        for (label, m) in &res.mismatch {
+            let _ = writeln!(
+                s,
+                "| {label} | {} / {} / {} | {} / {} / {} | {:.0} % / {:.0} % / {:.0} % |",
+                e(m.mean_n[0]),
+                e(m.mean_n[1]),
+                e(m.mean_n[2]),
+                e(m.rms_n[0]),
+                e(m.rms_n[1]),
+                e(m.rms_n[2]),
+                m.offset_decrease[0],
+                m.offset_decrease[1],
+                m.offset_decrease[2]
+            );
+        }
+    }
     if !res.online.is_empty() {
         let _ = writeln!(
             s,
@@ -914,6 +997,7 @@ pub fn to_json(res: &EvalResults, m: &SsmpWeights) -> Value {
         "prediction": res.prediction.iter().map(|(l, b, o)| json!({"trajectory": l, "baseline": b.as_ref().map(j3), "ssmp": j3(o)})).collect::<Vec<_>>(),
         "grid": res.grid.iter().map(|((h, n), a)| json!({"h": h, "N": n, "armse": j3(a)})).collect::<Vec<_>>(),
         "hybrid": res.hybrid.iter().map(|(l, o, h)| json!({"gear": l, "offline": j3(o), "hybrid": j3(h)})).collect::<Vec<_>>(),
+        "loaded_mismatch": res.mismatch.iter().map(|(l, m)| json!({"trajectory": l, "mean_error_step_n": j3(&m.mean_n), "rms_step_n": j3(&m.rms_n), "constant_correction_decrease_percent": j3(&m.offset_decrease)})).collect::<Vec<_>>(),
         "online_grid": res.online.iter().enumerate().map(|(i, row)| json!({"loops": GRID_LOOPS[i], "arm_decrease_percent": GRID_RATES.iter().zip(row).map(|(r, d)| json!({"learning_rate": r, "decrease": d})).collect::<Vec<_>>()})).collect::<Vec<_>>(),
         "ticks": res.ticks.iter().map(|(l, t, k)| json!({"trajectory": l, "ticks": t, "scored": k})).collect::<Vec<_>>(),
         "plots": res.plots.iter().map(|p| p.display().to_string()).collect::<Vec<_>>(),
