@@ -182,9 +182,13 @@ pub fn panels_png(
                 .build_cartesian_2d(x.0..x.1, (y.0..y.1).log_scale())
                 .map_err(|e| plot_err(path, e))?;
             let mut mesh = chart.configure_mesh();
+            // Log-scale key points near a decade edge print as 0.0100000000001; one
+            // significant digit in scientific notation keeps the axis readable.
+            let fmt = |v: &f64| format!("{v:.0e}");
             if text {
                 mesh.x_desc(x_label)
                     .y_desc(p.y_label.as_str())
+                    .y_label_formatter(&fmt)
                     .label_style(("sans-serif", 14));
             } else {
                 mesh.x_labels(0).y_labels(0);
