@@ -79,6 +79,39 @@ pub(crate) fn g(w: &SsmpWeights, f: &[f64], u_norm: &[f64]) -> Vec<f64> {
     affine(&w.g3_w, &w.g3_b, &a2)
 }
 
+/// `Wᵀ g` for row-major `W` (`out x in`).
+fn affine_t(w: &[f32], g: &[f64], n_in: usize) -> Vec<f64> {
+    let mut x = vec![0.0; n_in];
+    for (o, &go) in g.iter().enumerate() {
+        for c in 0..n_in {
+            x[c] += f64::from(w[o * n_in + c]) * go;
+        }
+    }
+    x
+}
+
+/// The gradient of `<g_out, G(F, u_norm)>` with respect to `u_norm`, by the chain rule
+/// through the three layers of G (the f64 counterpart of the runtime's `g_vjp`).
+pub(crate) fn g_vjp(w: &SsmpWeights, f: &[f64], u_norm: &[f64], g_out: &[f64]) -> Vec<f64> {
+    let x: Vec<f64> = f.iter().chain(u_norm).copied().collect();
+    let z1 = affine(&w.g1_w, &w.g1_b, &x);
+    let a1 = relu(z1.clone());
+    let z2 = affine(&w.g2_w, &w.g2_b, &a1);
+    let mut g2 = affine_t(&w.g3_w, g_out, z2.len());
+    for (g, z) in g2.iter_mut().zip(&z2) {
+        if *z <= 0.0 {
+            *g = 0.0;
+        }
+    }
+    let mut g1 = affine_t(&w.g2_w, &g2, z1.len());
+    for (g, z) in g1.iter_mut().zip(&z1) {
+        if *z <= 0.0 {
+            *g = 0.0;
+        }
+    }
+    affine_t(&w.g1_w, &g1, x.len())[f.len()..].to_vec()
+}
+
 /// Physical N-step change from physical cells and future inputs.
 pub(crate) fn predict(w: &SsmpWeights, cells: &[[f32; CELL_DIM]], u: &[f32]) -> Vec<f64> {
     let cells_n: Vec<Vec<f64>> = cells.iter().map(|c| norm_cell(w, c)).collect();

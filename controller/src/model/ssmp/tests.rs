@@ -180,3 +180,62 @@ fn g_vjp_matches_central_differences() {
         }
     }
 }
+
+/// The f64 bar: G's Jacobian by the chain rule in f64 against f64 central differences
+/// below 1e-6 (the f32 runtime's VJP is checked against both in the test above).
+#[test]
+fn g_vjp_in_f64_matches_central_differences_to_1e_6() {
+    let mut rng = SplitMix64::new(8);
+    for (s, &(h, n, j)) in DIMS.iter().enumerate() {
+        let w = SsmpWeights::random(ModelMeta::new(h, n, j, 20), 300 + s as u64);
+        for _ in 0..3 {
+            let (cells, u) = random_inputs(&w, &mut rng);
+            let cells_n: Vec<Vec<f64>> =
+                cells.iter().map(|c| reference::norm_cell(&w, c)).collect();
+            let f = reference::features(&w, &cells_n);
+            let u_n = reference::norm_future(&w, &u);
+            let g_out: Vec<f64> = (0..JOINTS * n)
+                .map(|_| f64::from(rng.symmetric(1.0)))
+                .collect();
+            let an = reference::g_vjp(&w, &f, &u_n, &g_out);
+            let dot = |x: &[f64]| -> f64 {
+                reference::g(&w, &f, x)
+                    .iter()
+                    .zip(&g_out)
+                    .map(|(a, b)| a * b)
+                    .sum()
+            };
+            let eps = 1e-6;
+            let fd: Vec<f64> = (0..u_n.len())
+                .map(|i| {
+                    let mut p = u_n.clone();
+                    p[i] += eps;
+                    let a = dot(&p);
+                    p[i] -= 2.0 * eps;
+                    (a - dot(&p)) / (2.0 * eps)
+                })
+                .collect();
+            let e = rel_err(&an, &fd);
+            assert!(e < 1e-6, "h{h} N{n} j{j}: f64 rel err {e}");
+            // And the f32 runtime against the f64 chain rule at the same point.
+            let model = Ssmp::new(&w, Isa::detect());
+            let mut ws = SsmpWorkspace::new(&model);
+            let mut dq = vec![0.0; model.n_out()];
+            model.predict(&cells, &u, &mut ws, &mut dq);
+            let mut g32 = AlignedBuf::zeros(model.op);
+            for (d, &v) in g32.iter_mut().zip(&g_out) {
+                *d = v as f32;
+            }
+            let mut g_u = AlignedBuf::zeros(model.up);
+            let u_n32 = ws.u_norm.clone();
+            model.g_forward(&ws.cg, &u_n32, &mut ws.tape);
+            model.g_vjp(&mut ws.tape, &g32, &mut g_u);
+            let rt: Vec<f64> = g_u.iter().take(u_n.len()).map(|&x| f64::from(x)).collect();
+            let e32 = rel_err(&rt, &an);
+            assert!(
+                e32 < 1e-3,
+                "h{h} N{n} j{j}: f32 runtime vs f64 rel err {e32}"
+            );
+        }
+    }
+}
