@@ -631,13 +631,21 @@ fn online_model_learns_a_constant_disturbance() {
     assert!(last_loss < 0.2 * first, "loss {first} -> {last_loss}");
 }
 
-#[test]
-fn closed_loop_on_the_flow_machine_reaches_the_target_and_idles_low() {
-    // The machine the synthetic model describes (joint k moves by step_k (relu(u + w) -
-    // relu(w - u)) per period); the model lacks the motion between t-1 and t, a real mismatch.
-    let n = 10;
-    let step = [0.01f32, 0.01, -0.01];
-    let w = crate::model::synthetic::flow_model(n, step);
+/// What a closed-loop run on the flow machine left behind.
+struct FlowRun {
+    q: [f32; 3],
+    target: [f32; 3],
+    high_seen: bool,
+    /// Non-zero commands inside the valves' overlap (commands that move nothing).
+    inside_overlap: usize,
+    controller: Nmpc,
+}
+
+/// 400 ticks of the NMPC on the machine the synthetic model describes (joint k moves by
+/// step_k (relu(v + w) - relu(w - v)) per period), behind spools with `overlap` (v is the
+/// opening past it; 0: v = u). The model's own `valve_dead_zone` says what it compensates.
+/// The model lacks the motion between t-1 and t, a real mismatch.
+fn run_flow_machine(w: &SsmpWeights, n: usize, step: [f32; 3], overlap: f32) -> FlowRun {
     let mut cfg = ControllerConfig::for_dims(1, n, w.meta.hidden);
     cfg.online.enabled = false;
     cfg.nmpc.velocity_weight = [1e-3; JOINTS];
@@ -645,13 +653,14 @@ fn closed_loop_on_the_flow_machine_reaches_the_target_and_idles_low() {
     // tick, the step must be large enough to still act on a 1 cm-scale error.
     cfg.nmpc.step_size = 20.0;
     cfg.nmpc.error_threshold_rad = 0.02;
-    let mut c = Nmpc::new(&cfg, &w).unwrap();
+    let mut c = Nmpc::new(&cfg, w).unwrap();
     let mut q = [0.0f32; 3];
     let mut applied = [0.0, 0.0, 0.0, 1150.0];
     let target = [0.4f32, -0.3, -0.5];
     let r_pos: Vec<f32> = (0..3 * n).map(|i| target[i % 3]).collect();
     let r_vel = vec![0.0f32; 3 * n];
     let mut high_seen = false;
+    let mut inside_overlap = 0;
     for k in 0..400u64 {
         let input = TickInput {
             now_ns: k * DT_NS,
@@ -675,21 +684,40 @@ fn closed_loop_on_the_flow_machine_reaches_the_target_and_idles_low() {
         let w_n = (cmd.engine_rpm - 1000.0) / 900.0;
         for j in 0..3 {
             let u = cmd.valves[j];
-            q[j] += step[j] * ((u + w_n).max(0.0) - (w_n - u).max(0.0));
+            if u != 0.0 && u.abs() < overlap - 1e-6 {
+                inside_overlap += 1;
+            }
+            let v = crate::model::meta::valve_to_opening(u, overlap);
+            q[j] += step[j] * ((v + w_n).max(0.0) - (w_n - v).max(0.0));
         }
         applied = [cmd.valves[0], cmd.valves[1], cmd.valves[2], cmd.engine_rpm];
     }
+    FlowRun {
+        q,
+        target,
+        high_seen,
+        inside_overlap,
+        controller: c,
+    }
+}
+
+#[test]
+fn closed_loop_on_the_flow_machine_reaches_the_target_and_idles_low() {
+    let n = 10;
+    let step = [0.01f32, 0.01, -0.01];
+    let w = crate::model::synthetic::flow_model(n, step);
+    let r = run_flow_machine(&w, n, step, 0.0);
     for j in 0..3 {
         assert!(
-            (q[j] - target[j]).abs() < 0.005,
+            (r.q[j] - r.target[j]).abs() < 0.005,
             "joint {j}: {} vs {}",
-            q[j],
-            target[j]
+            r.q[j],
+            r.target[j]
         );
     }
-    assert!(high_seen, "a 0.5 rad move should use the high gear");
+    assert!(r.high_seen, "a 0.5 rad move should use the high gear");
     assert_eq!(
-        c.gear(),
+        r.controller.gear(),
         Gear::Low,
         "at rest on the target the engine idles low"
     );
@@ -697,64 +725,21 @@ fn closed_loop_on_the_flow_machine_reaches_the_target_and_idles_low() {
 
 #[test]
 fn dead_zone_model_commands_past_the_overlap_and_reaches_the_target() {
-    // The same flow machine behind closed-centre spools with a 0.2 overlap: it moves by the
-    // opening v = sign(u) max(0, |u| - 0.2) / 0.8. A model trained on openings (metadata
-    // valve_dead_zone = 0.2) is the synthetic model itself; the NMPC must record the applied
-    // commands as openings and command u = sign(v) (0.2 + 0.8 |v|).
+    // The same flow machine behind closed-centre spools with a 0.2 overlap. A model trained
+    // on openings (metadata valve_dead_zone = 0.2) is the synthetic model itself; the NMPC
+    // must record the applied commands as openings and command u = sign(v) (0.2 + 0.8 |v|).
     let n = 10;
     let step = [0.01f32, 0.01, -0.01];
     let mut w = crate::model::synthetic::flow_model(n, step);
     w.meta.valve_dead_zone = [0.2; JOINTS];
-    let mut cfg = ControllerConfig::for_dims(1, n, w.meta.hidden);
-    cfg.online.enabled = false;
-    cfg.nmpc.velocity_weight = [1e-3; JOINTS];
-    cfg.nmpc.step_size = 20.0;
-    cfg.nmpc.error_threshold_rad = 0.02;
-    let mut c = Nmpc::new(&cfg, &w).unwrap();
-    let mut q = [0.0f32; 3];
-    let mut applied = [0.0, 0.0, 0.0, 1150.0];
-    let target = [0.4f32, -0.3, -0.5];
-    let r_pos: Vec<f32> = (0..3 * n).map(|i| target[i % 3]).collect();
-    let r_vel = vec![0.0f32; 3 * n];
-    let mut inside_overlap = 0;
-    for k in 0..400u64 {
-        let input = TickInput {
-            now_ns: k * DT_NS,
-            state: [q[0], q[1], q[2], 0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
-            applied,
-            reference: Reference {
-                position_rad: &r_pos,
-                velocity_rad_s: &r_vel,
-            },
-        };
-        let cmd = match c.step(&input) {
-            Ok(sol) => sol.command,
-            Err(StepError::HistoryNotReady { .. }) => Command {
-                valves: [0.0; 3],
-                engine_rpm: 1150.0,
-                gear: Gear::Low,
-            },
-            Err(e) => panic!("{e}"),
-        };
-        let w_n = (cmd.engine_rpm - 1000.0) / 900.0;
-        for j in 0..3 {
-            let u = cmd.valves[j];
-            // A non-zero command inside the overlap would be a command that moves nothing.
-            if u != 0.0 && u.abs() < 0.2 - 1e-6 {
-                inside_overlap += 1;
-            }
-            let v = crate::model::meta::valve_to_opening(u, 0.2);
-            q[j] += step[j] * ((v + w_n).max(0.0) - (w_n - v).max(0.0));
-        }
-        applied = [cmd.valves[0], cmd.valves[1], cmd.valves[2], cmd.engine_rpm];
-    }
-    assert_eq!(inside_overlap, 0);
+    let r = run_flow_machine(&w, n, step, 0.2);
+    assert_eq!(r.inside_overlap, 0);
     for j in 0..3 {
         assert!(
-            (q[j] - target[j]).abs() < 0.005,
+            (r.q[j] - r.target[j]).abs() < 0.005,
             "joint {j}: {} vs {}",
-            q[j],
-            target[j]
+            r.q[j],
+            r.target[j]
         );
     }
 }

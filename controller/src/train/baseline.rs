@@ -420,15 +420,6 @@ pub fn train_baseline(
     };
     let mut m = StepMlp::new(meta, cfg.seed, cfg.learning_rate)?;
     let report = fit(&mut m, train, &ti, val, &vi, cfg, obs)?;
-    let p = &mut m.meta.provenance;
-    p.steps = Some(report.best_step);
-    p.train_loss = report
-        .best_train_loss
-        .is_finite()
-        .then_some(report.best_train_loss);
-    p.validation_loss = report
-        .best_validation_loss
-        .is_finite()
-        .then_some(report.best_validation_loss);
+    report.record(&mut m.meta.provenance);
     Ok((m, report))
 }

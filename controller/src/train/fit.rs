@@ -174,6 +174,22 @@ pub struct FitReport {
     pub stopped: StopReason,
 }
 
+impl FitReport {
+    /// Writes the step, train and validation loss of the kept weights into `p` (losses only
+    /// when finite).
+    pub fn record(&self, p: &mut crate::model::meta::Provenance) {
+        p.steps = Some(self.best_step);
+        p.train_loss = self
+            .best_train_loss
+            .is_finite()
+            .then_some(self.best_train_loss);
+        p.validation_loss = self
+            .best_validation_loss
+            .is_finite()
+            .then_some(self.best_validation_loss);
+    }
+}
+
 /// Progress callbacks.
 pub trait Observer {
     /// After every step.

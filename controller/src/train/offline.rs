@@ -210,16 +210,8 @@ pub fn train_ssmp(
     let p = &mut w.meta.provenance;
     // The initialisation marks its weights "random"; these came from the data.
     p.dataset = Some(spec.dataset.clone());
-    p.steps = Some(report.best_step);
+    report.record(p);
     p.batch = Some(cfg.batch);
-    p.train_loss = report
-        .best_train_loss
-        .is_finite()
-        .then_some(report.best_train_loss);
-    p.validation_loss = report
-        .best_validation_loss
-        .is_finite()
-        .then_some(report.best_validation_loss);
     p.seed = Some(cfg.seed);
     p.created_unix_s = std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
