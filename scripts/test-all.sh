@@ -9,6 +9,9 @@ cd "$(dirname "$0")/.."
 
 step() { printf '\n==> %s\n' "$*"; }
 t_all=$(date +%s)
+# A one-shot build gains nothing from incremental caches (1.2 GB of target/ on a clean clone),
+# and CI disks can be small.
+export CARGO_INCREMENTAL="${CARGO_INCREMENTAL:-0}"
 
 need=()
 for p in user-mode-linux kmod iproute2 can-utils gcc libc6-dev; do
@@ -24,6 +27,8 @@ else
   step "apt packages present: user-mode-linux kmod iproute2 can-utils gcc"
 fi
 
+step "free disk: $(df -h --output=avail . | tail -1 | tr -d ' ') (a clean run needs about 6 GB)"
+
 step "cargo fmt --check"
 cargo fmt --all --check
 
@@ -36,4 +41,5 @@ cargo test --workspace
 step "vcan suite (vcan-runner)"
 cargo run --release -p vcan_tests --bin vcan-runner -- --release
 
+step "target/ is $(du -sh "${CARGO_TARGET_DIR:-target}" | cut -f1)"
 step "all green in $(( $(date +%s) - t_all )) s"

@@ -180,9 +180,15 @@ pub enum LinkError {
         /// How far ahead of the receiver's clock.
         ahead_ns: u64,
     },
-    /// Packet from an older session than the current one.
+    /// Packet from a session that is no longer tracked (older than an evicted session).
     #[error("packet from superseded session {0:#x}")]
     OldSession(u32),
+    /// A goal or mode request older than the last accepted one (delivered out of order).
+    #[error("command {behind_ns} ns older than the last accepted command")]
+    Superseded {
+        /// How much older.
+        behind_ns: u64,
+    },
     /// Unknown message kind.
     #[error("unknown message kind {0}")]
     Kind(u8),

@@ -259,7 +259,8 @@ pub enum LinkDrop {
     Tag,
     /// Sequence number already seen or left of the window.
     Replayed,
-    /// Older than `link.max_age_ms`, or from the future, or an old session.
+    /// Older than `link.max_age_ms`, or from the future, or from an evicted session, or a
+    /// command older than the last accepted one.
     Stale,
     /// Bad length, magic, version, suite, kind or body.
     Malformed,

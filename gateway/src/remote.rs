@@ -2,8 +2,9 @@
 //! mode requests and heartbeats as authenticated datagrams, and receives telemetry.
 //!
 //! Every station process starts a fresh random session, so several can run side by side (a
-//! `heartbeat` in one terminal, `goal` and `mode` commands in another): the gateway accepts
-//! a new session whose timestamps are newer than the last accepted packet's. Telemetry goes
+//! `heartbeat` in one terminal, `goal` and `mode` commands in another): the gateway tracks the
+//! most recent sessions side by side and applies commands in the order they were issued
+//! (see `drivers::link`). Telemetry goes
 //! to `[link] peer`, so `watch` binds that address; with no `peer` configured the gateway
 //! answers the last authenticated sender, and `watch` sends heartbeats itself to be it.
 

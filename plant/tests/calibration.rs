@@ -8,6 +8,9 @@
 //! fully retracted to fully extended (and back). The stick times are full strokes. The boom
 //! times are not: they start with the tool on the ground. Both readings are printed, with the
 //! full-stroke time the issue asks for; the table is in the report of this crate.
+//!
+//! CAT's procedure says "do not include the time of the snubber operation": the stopwatch stops
+//! where the cylinder enters its end cushion (`cushion_length_m` before the end), here too.
 
 mod common;
 use common::*;
@@ -17,8 +20,6 @@ const CAT_BOOM_EXTEND: f64 = 3.1;
 const CAT_BOOM_RETRACT: f64 = 1.8;
 const CAT_STICK_EXTEND: f64 = 3.2;
 const CAT_STICK_RETRACT: f64 = 2.5;
-/// The stopwatch stops within this of the end of stroke (the cushion's last millimetres).
-const END_M: f64 = 0.005;
 
 struct Row {
     name: &'static str,
@@ -64,18 +65,23 @@ fn cycle_times_swing_speed_and_the_reference_table() {
     let ph = physics();
     let [[boom_lo, boom_hi], [arm_lo, arm_hi]] = ph.joint_ranges();
     let (s_boom, s_arm) = (ph.stroke_length(0), ph.stroke_length(1));
+    let cfg = tables().plant;
+    let (end_boom, end_arm) = (
+        cfg.boom_cylinder.cushion_length_m,
+        cfg.arm_cylinder.cushion_length_m,
+    );
     // Stick retracted = arm out = the largest arm angle.
     let stick_out = deg(arm_hi);
     let ground = ground_contact_boom(arm_hi);
 
     let boom_raise_full = stroke_time([0.0, deg(boom_lo), stick_out], 0, 1.0, |o| {
-        o.cylinder_stroke_m[0] > s_boom - END_M
+        o.cylinder_stroke_m[0] > s_boom - end_boom
     });
     let boom_lower_full = stroke_time([0.0, deg(boom_hi), stick_out], 0, -1.0, |o| {
-        o.cylinder_stroke_m[0] < END_M
+        o.cylinder_stroke_m[0] < end_boom
     });
     let boom_raise_cat = stroke_time([0.0, deg(ground), stick_out], 0, 1.0, |o| {
-        o.cylinder_stroke_m[0] > s_boom - END_M
+        o.cylinder_stroke_m[0] > s_boom - end_boom
     });
     // The notes' reading of the CAT time (§1: "a 3.1 s boom raise needs ≈ 440 L/min over ~1 m
     // of stroke"): the last metre of the stroke, from standstill.
@@ -83,14 +89,14 @@ fn cycle_times_swing_speed_and_the_reference_table() {
         [0.0, deg(ph.angle_at_stroke(0, s_boom - 1.0)), stick_out],
         0,
         1.0,
-        |o| o.cylinder_stroke_m[0] > s_boom - END_M,
+        |o| o.cylinder_stroke_m[0] > s_boom - end_boom,
     );
     let boom_lower_cat = stroke_time([0.0, deg(boom_hi), stick_out], 0, -1.0, |o| o.q[1] < ground);
     let arm_in = stroke_time([0.0, 0.0, deg(arm_hi)], 1, 1.0, |o| {
-        o.cylinder_stroke_m[1] > s_arm - END_M
+        o.cylinder_stroke_m[1] > s_arm - end_arm
     });
     let arm_out = stroke_time([0.0, 0.0, deg(arm_lo)], 1, -1.0, |o| {
-        o.cylinder_stroke_m[1] < END_M
+        o.cylinder_stroke_m[1] < end_arm
     });
 
     let rows = [
@@ -130,6 +136,11 @@ fn cycle_times_swing_speed_and_the_reference_table() {
             reference_s: CAT_STICK_RETRACT,
         },
     ];
+    println!(
+        "tool on the ground with the stick out: boom at {:.1}°, {:.0} % of the boom stroke left",
+        deg(ground),
+        (1.0 - ph.stroke_at(0, ground) / s_boom) * 100.0
+    );
     println!("| function at 1750 rpm | simulated (s) | CAT 323F (s) | deviation |");
     println!("|---|---|---|---|");
     for r in &rows {
@@ -164,14 +175,20 @@ fn cycle_times_swing_speed_and_the_reference_table() {
         "arm out {arm_out:.2} s"
     );
     assert!(within(rpm, 11.0, 0.1), "swing {rpm:.2} rpm");
-    // Over the last metre it is 3.8 s (+23 %): the raise runs at ~86 % of the pump's
-    // geometric flow (power limit at 1750 rpm); printed in the table, not asserted.
+    // The notes' reading of the CAT time: ~1 m of stroke at both pumps' flow. The raise runs
+    // at ~86 % of the pump's geometric flow (power limit at 1750 rpm).
+    assert!(
+        within(boom_raise_1m, CAT_BOOM_EXTEND, 0.2),
+        "boom raise over the last metre {boom_raise_1m:.2} s"
+    );
     assert!(boom_raise_1m < boom_raise_full);
     // Boom raise cannot be a 3.1 s full stroke: 2 × 113 cm² × 1.26 m = 28.5 L in 3.1 s is
     // 550 L/min, beyond the pump (238 cm³/rev × 1750 rpm = 417 L/min). The simulated full
     // stroke must be flow-limited: at most 25 % above what the pump's geometric flow allows.
     let t = tables();
-    let v_head = 2.0 * std::f64::consts::PI / 4.0 * t.plant.boom_cylinder.bore_m.powi(2) * s_boom;
+    let v_head = 2.0 * std::f64::consts::PI / 4.0
+        * t.plant.boom_cylinder.bore_m.powi(2)
+        * (s_boom - end_boom);
     let q_max = t.plant.pump.max_displacement_cc * 1e-6 * HIGH / 60.0;
     let bound = v_head / q_max;
     println!("boom raise full stroke: {boom_raise_full:.2} s; pump-flow bound {bound:.2} s");

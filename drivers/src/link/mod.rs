@@ -25,9 +25,21 @@
 //!
 //! Receiving, in order: length, magic, version, suite, kind, body length; if the session is the
 //! current one, a window check (no state change); the tag; then the age; only then the window
-//! moves (RFC 4303 A2: verify before updating). A packet from a new session is accepted only
-//! if its timestamp is newer than the last accepted packet's, so old sessions cannot be
-//! replayed to reset the window. Everything is in place in the caller's buffer: no allocation.
+//! moves (RFC 4303 A2: verify before updating). Everything is in place in the caller's buffer:
+//! no allocation.
+//!
+//! Several station processes may talk at once (a heartbeat in one terminal, one-shot `goal` and
+//! `mode` commands from another), so the receiver keeps a replay window for each of the
+//! [`SESSIONS`] most recently heard sessions, not only the newest one: a one-shot command sealed
+//! just before another process's heartbeat, and delivered just after it, is still accepted. Two
+//! rules keep what the single window guaranteed:
+//! - a session no longer tracked cannot replay itself: a packet from an unknown session must be
+//!   newer than the last packet of every session evicted so far, and stays so for as long as
+//!   its session is tracked again ([`LinkError::OldSession`]);
+//! - commands (goals and mode requests) take effect in the order they were issued, whichever
+//!   session and whatever the delivery order: a command older than the last accepted command
+//!   is refused ([`LinkError::Superseded`]), so a delayed "run" never overrides a newer "stop"
+//!   (idle and stop themselves are honoured whenever they arrive: they only make it safer).
 
 pub mod message;
 pub mod replay;
@@ -296,15 +308,36 @@ pub struct Received {
     pub t_send_ns: u64,
 }
 
+/// Sessions whose replay windows a receiver keeps at once.
+pub const SESSIONS: usize = 8;
+
+/// One tracked session.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+struct SessionSlot {
+    id: u32,
+    window: ReplayWindow,
+    /// Newest timestamp accepted from this session.
+    last_t_ns: u64,
+    /// Every packet must be newer than this: the evicted sessions' newest timestamp when the
+    /// session was admitted, so a session evicted and heard again cannot replay what it sent
+    /// before its eviction.
+    floor_t_ns: u64,
+}
+
 /// Verifies packets of one direction.
 #[derive(Clone)]
 pub struct LinkReceiver {
     auth: Auth,
     suite: AuthSuite,
     limits: ReceiverLimits,
-    session: Option<u32>,
-    window: ReplayWindow,
-    last_t_ns: u64,
+    slots: [Option<SessionSlot>; SESSIONS],
+    /// Session of the newest accepted packet.
+    newest: Option<u32>,
+    newest_t_ns: u64,
+    /// Newest timestamp of any evicted session: an unknown session must be newer.
+    evicted_t_ns: u64,
+    /// Timestamp of the last accepted command (goal or mode request).
+    last_command_t_ns: u64,
 }
 
 impl LinkReceiver {
@@ -315,16 +348,24 @@ impl LinkReceiver {
             auth: Auth::new(key, suite, dir),
             suite,
             limits,
-            session: None,
-            window: ReplayWindow::new(),
-            last_t_ns: 0,
+            slots: [None; SESSIONS],
+            newest: None,
+            newest_t_ns: 0,
+            evicted_t_ns: 0,
+            last_command_t_ns: 0,
         }
     }
 
-    /// The session currently accepted.
+    /// The session of the newest accepted packet.
     #[must_use]
     pub const fn session(&self) -> Option<u32> {
-        self.session
+        self.newest
+    }
+
+    fn slot(&self, session: u32) -> Option<usize> {
+        self.slots
+            .iter()
+            .position(|s| s.is_some_and(|s| s.id == session))
     }
 
     /// Verifies (and, for the AEAD suite, decrypts in place) one datagram received at `now_ns`.
@@ -365,8 +406,10 @@ impl LinkReceiver {
         let mut t_b = [0u8; 8];
         t_b.copy_from_slice(&header[20..28]);
         let t_send_ns = u64::from_le_bytes(t_b);
-        let same_session = self.session == Some(session);
-        if same_session && !self.window.check(seq) {
+        let slot = self.slot(session);
+        if let Some(i) = slot
+            && self.slots[i].is_some_and(|s| !s.window.check(seq))
+        {
             return Err(LinkError::Replayed(seq));
         }
         let (body, tag) = rest.split_at_mut(body_len);
@@ -397,22 +440,75 @@ impl LinkReceiver {
                 });
             }
         }
-        if !same_session && self.session.is_some() && t_send_ns <= self.last_t_ns {
+        let floor_t_ns = match slot {
+            Some(i) => self.slots[i].map_or(0, |s| s.floor_t_ns),
+            None => self.evicted_t_ns,
+        };
+        if t_send_ns <= floor_t_ns {
             return Err(LinkError::OldSession(session));
         }
         let msg = message::read_body(kind, body)?;
-        if !same_session {
-            self.session = Some(session);
-            self.window = ReplayWindow::new();
+        let command = matches!(msg, LinkMessage::Goal(_) | LinkMessage::Mode(_));
+        // Idle and stop make the machine safer whenever they arrive, so they are never refused
+        // for their order; they still order what comes after them.
+        let safe_side = matches!(
+            msg,
+            LinkMessage::Mode(ModeRequest::Idle | ModeRequest::Stop)
+        );
+        if command && !safe_side && t_send_ns < self.last_command_t_ns {
+            return Err(LinkError::Superseded {
+                behind_ns: self.last_command_t_ns - t_send_ns,
+            });
         }
-        self.window.accept(seq);
-        self.last_t_ns = self.last_t_ns.max(t_send_ns);
+        // Accepted: only now does any state change.
+        let i = slot.unwrap_or_else(|| self.admit(session));
+        if let Some(s) = &mut self.slots[i] {
+            s.window.accept(seq);
+            s.last_t_ns = s.last_t_ns.max(t_send_ns);
+        }
+        if command {
+            self.last_command_t_ns = self.last_command_t_ns.max(t_send_ns);
+        }
+        if t_send_ns >= self.newest_t_ns {
+            self.newest = Some(session);
+            self.newest_t_ns = t_send_ns;
+        }
         Ok(Received {
             msg,
             session,
             seq,
             t_send_ns,
         })
+    }
+
+    /// A slot for a new session: a free one, else the one heard from longest ago, whose last
+    /// timestamp then bounds every unknown session from below.
+    fn admit(&mut self, session: u32) -> usize {
+        let i = self
+            .slots
+            .iter()
+            .position(Option::is_none)
+            .unwrap_or_else(|| {
+                let mut oldest = 0;
+                for (j, s) in self.slots.iter().enumerate() {
+                    if let (Some(s), Some(o)) = (s, &self.slots[oldest])
+                        && s.last_t_ns < o.last_t_ns
+                    {
+                        oldest = j;
+                    }
+                }
+                oldest
+            });
+        if let Some(victim) = self.slots[i] {
+            self.evicted_t_ns = self.evicted_t_ns.max(victim.last_t_ns);
+        }
+        self.slots[i] = Some(SessionSlot {
+            id: session,
+            window: ReplayWindow::new(),
+            last_t_ns: 0,
+            floor_t_ns: self.evicted_t_ns,
+        });
+        i
     }
 }
 

@@ -171,11 +171,146 @@ fn window_reorders_and_sessions_only_move_forward() {
         .unwrap();
     assert_eq!(rx.open(&mut b[..n].to_vec(), now).unwrap().seq, 1);
     assert_eq!(rx.session(), Some(2));
-    // The old session's packets, although authentic and fresh enough, are refused now.
+    // The first session is still tracked: its undelivered heartbeat is accepted, once.
+    assert!(rx.open(&mut pkts[20].clone(), now).is_ok());
     assert_eq!(
         rx.open(&mut pkts[20].clone(), now),
-        Err(LinkError::OldSession(1))
+        Err(LinkError::Replayed(21))
     );
+    assert_eq!(rx.session(), Some(2), "the newest packet's session");
+}
+
+fn sealed(tx: &mut LinkSender, msg: LinkMessage, t_ns: u64) -> Vec<u8> {
+    let mut b = [0u8; MAX_PACKET_LEN];
+    let n = tx.seal(&msg, t_ns, &mut b).unwrap();
+    b[..n].to_vec()
+}
+
+fn station(session: u32) -> LinkSender {
+    LinkSender::new(
+        &key(),
+        AuthSuite::ChaCha20Poly1305,
+        Direction::StationToGateway,
+        session,
+    )
+}
+
+fn gateway_rx() -> LinkReceiver {
+    LinkReceiver::new(
+        &key(),
+        AuthSuite::ChaCha20Poly1305,
+        Direction::StationToGateway,
+        LIMITS,
+    )
+}
+
+const GOAL: LinkMessage = LinkMessage::Goal(Goal::Joints {
+    goal_id: 9,
+    q_rad: [0.3, 0.6, -1.7],
+});
+
+#[test]
+fn a_command_sealed_before_another_stations_heartbeat_but_delivered_after_it_is_accepted() {
+    // The race seen under UML: `remote goal` seals at t, a heartbeat process seals at t + 5 ms
+    // and is delivered first.
+    let mut rx = gateway_rx();
+    let mut beat = station(0xB0);
+    let mut cmd = station(0xC0);
+    let now = T0 + 50_000_000;
+    let mut b0 = sealed(&mut beat, LinkMessage::Heartbeat { counter: 0 }, T0);
+    assert!(rx.open(&mut b0, now).is_ok());
+    let mut goal = sealed(&mut cmd, GOAL, T0 + 10_000_000);
+    let mut b1 = sealed(
+        &mut beat,
+        LinkMessage::Heartbeat { counter: 1 },
+        T0 + 15_000_000,
+    );
+    assert!(rx.open(&mut b1, now).is_ok());
+    assert_eq!(rx.open(&mut goal.clone(), now).unwrap().msg, GOAL);
+    assert_eq!(rx.open(&mut goal, now), Err(LinkError::Replayed(1)));
+    // Both stay tracked: the heartbeat goes on.
+    let mut b2 = sealed(
+        &mut beat,
+        LinkMessage::Heartbeat { counter: 2 },
+        T0 + 20_000_000,
+    );
+    assert!(rx.open(&mut b2, now).is_ok());
+}
+
+#[test]
+fn commands_take_effect_in_the_order_issued_but_stop_is_always_honoured() {
+    let mut rx = gateway_rx();
+    let (mut a, mut b, mut c) = (station(1), station(2), station(3));
+    let now = T0 + 100_000_000;
+    let mut stop = sealed(&mut a, LinkMessage::Mode(ModeRequest::Stop), T0 + 10);
+    let mut goal = sealed(&mut b, GOAL, T0 + 20);
+    let mut run = sealed(&mut c, LinkMessage::Mode(ModeRequest::Run), T0 + 30);
+    // Delivered run, goal, stop: the older goal would re-target a machine told to run after
+    // it, so it is refused; the stop, older still, is obeyed all the same.
+    assert!(rx.open(&mut run, now).is_ok());
+    assert_eq!(
+        rx.open(&mut goal.clone(), now),
+        Err(LinkError::Superseded { behind_ns: 10 })
+    );
+    assert_eq!(
+        rx.open(&mut stop, now).unwrap().msg,
+        LinkMessage::Mode(ModeRequest::Stop)
+    );
+    // The refusal moved nothing: the goal is still refused, not "replayed".
+    assert_eq!(
+        rx.open(&mut goal, now),
+        Err(LinkError::Superseded { behind_ns: 10 })
+    );
+    // Inside one session too: reset sealed after a goal, delivered before it.
+    let mut d = station(4);
+    let mut goal2 = sealed(&mut d, GOAL, T0 + 40);
+    let mut reset = sealed(&mut d, LinkMessage::Mode(ModeRequest::Reset), T0 + 50);
+    assert!(rx.open(&mut reset, now).is_ok());
+    assert_eq!(
+        rx.open(&mut goal2, now),
+        Err(LinkError::Superseded { behind_ns: 10 })
+    );
+    // Heartbeats are not commands: an old one from a tracked session still counts.
+    let mut hb = sealed(&mut a, LinkMessage::Heartbeat { counter: 0 }, T0 + 15);
+    assert!(rx.open(&mut hb, now).is_ok());
+}
+
+#[test]
+fn an_evicted_session_cannot_come_back() {
+    let mut rx = gateway_rx();
+    let now = T0 + 100_000_000;
+    let mut first = station(100);
+    let mut h0 = sealed(&mut first, LinkMessage::Heartbeat { counter: 0 }, T0);
+    // Sealed, held back by the network, delivered after the eviction.
+    let mut held = sealed(&mut first, LinkMessage::Heartbeat { counter: 1 }, T0 + 1);
+    assert!(rx.open(&mut h0.clone(), now).is_ok());
+    // SESSIONS newer sessions push session 100 (heard from longest ago) out.
+    for k in 0..SESSIONS as u32 {
+        let mut tx = station(200 + k);
+        let mut p = sealed(
+            &mut tx,
+            LinkMessage::Heartbeat { counter: 0 },
+            T0 + 10 + u64::from(k),
+        );
+        assert!(rx.open(&mut p, now).is_ok(), "session {k}");
+    }
+    // Its window is gone, so what it sent before can no longer be told from a replay: refused,
+    // authentic and fresh as it is.
+    assert_eq!(
+        rx.open(&mut h0.clone(), now),
+        Err(LinkError::OldSession(100))
+    );
+    // A packet newer than anything it had delivered is not a replay: accepted, and the session
+    // is tracked again, still refusing its old packets.
+    assert!(rx.open(&mut held, now).is_ok());
+    assert_eq!(rx.open(&mut h0, now), Err(LinkError::OldSession(100)));
+    // Re-admitting it evicted session 200 (last heard at T0 + 10): a new session must be newer
+    // than that.
+    let mut late = station(300);
+    let mut p = sealed(&mut late, LinkMessage::Heartbeat { counter: 0 }, T0 + 10);
+    assert_eq!(rx.open(&mut p, now), Err(LinkError::OldSession(300)));
+    let mut p = sealed(&mut late, LinkMessage::Heartbeat { counter: 1 }, T0 + 11);
+    assert!(rx.open(&mut p, now).is_ok());
 }
 
 #[test]

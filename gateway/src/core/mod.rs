@@ -235,9 +235,10 @@ fn drop_reason(e: &LinkError) -> LinkDrop {
     match e {
         LinkError::Tag => LinkDrop::Tag,
         LinkError::Replayed(_) => LinkDrop::Replayed,
-        LinkError::Stale { .. } | LinkError::Future { .. } | LinkError::OldSession(_) => {
-            LinkDrop::Stale
-        }
+        LinkError::Stale { .. }
+        | LinkError::Future { .. }
+        | LinkError::OldSession(_)
+        | LinkError::Superseded { .. } => LinkDrop::Stale,
         _ => LinkDrop::Malformed,
     }
 }
