@@ -27,7 +27,7 @@ else
   step "apt packages present: user-mode-linux kmod iproute2 can-utils gcc"
 fi
 
-step "free disk: $(df -h --output=avail . | tail -1 | tr -d ' ') (a clean run needs about 6 GB)"
+step "free disk: $(df -h --output=avail . | tail -1 | tr -d ' ') (a clean run fills target/ with about 3.6 GB)"
 
 step "cargo fmt --check"
 cargo fmt --all --check
