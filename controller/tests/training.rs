@@ -13,7 +13,9 @@ use controller::model::{CELL_DIM, JOINTS, Ssmp};
 use controller::rng::SplitMix64;
 use controller::train::baseline::{BaselineSpec, train_baseline};
 use controller::train::data::{Trajectory, split_by_trajectory};
-use controller::train::eval::{baseline_armse, horizon_rmse, hybrid_armse, ssmp_armse};
+use controller::train::eval::{
+    baseline_armse, hindsight_linear, horizon_rmse, hybrid_armse, ssmp_armse,
+};
 use controller::train::fit::{EvalPoint, FitConfig, Observer, Silent, StopReason};
 use controller::train::offline::{OfflineSpec, train_ssmp};
 
@@ -246,4 +248,33 @@ fn hybrid_learns_a_changed_plant() {
             r.offline.armse[j]
         );
     }
+}
+
+#[test]
+fn a_hindsight_linear_fit_removes_a_gain_change() {
+    let trajs: Vec<Trajectory> = (0..6).map(|s| synthetic(1500, s, 1.0)).collect();
+    let (train, val) = split_by_trajectory(trajs, 0.2, 3);
+    let (w, _) = train_ssmp(&spec(8, 5, 32), &train, &val, &cfg(300, 9), &mut Silent).unwrap();
+    let model = Ssmp::new(&w, Isa::detect());
+    // 30 % less valve gain: at a fixed gear the residual is linear in the openings. 6000 ticks,
+    // so that the first half sees every gear (measured: 71 / 70 / 79 % whole run, 58 / 48 / 73 %
+    // first half to second).
+    let loaded = synthetic(6000, 56, 0.7);
+    let r = hindsight_linear(&model, &loaded, 10.0);
+    let dec = |a: &[f64; 3], b: &[f64; 3], j: usize| 100.0 * (1.0 - b[j] / a[j]);
+    for j in 0..JOINTS {
+        let whole = dec(&r.offline.armse, &r.in_sample.armse, j);
+        let held = dec(&r.second_half_offline.armse, &r.second_half.armse, j);
+        println!("joint {j}: whole run {whole:.0} %, first half -> second {held:.0} %");
+        assert!(
+            whole > 50.0 && held > 30.0,
+            "joint {j}: {whole:.0} % / {held:.0} %"
+        );
+    }
+    // Scored on the same ticks as G alone.
+    assert_eq!(r.offline.series.len(), r.in_sample.series.len());
+    assert_eq!(
+        r.second_half.series.len(),
+        r.second_half_offline.series.len()
+    );
 }

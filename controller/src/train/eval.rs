@@ -237,3 +237,105 @@ pub fn hybrid_armse(
         diverged,
     }
 }
+
+/// What a linear correction of G could give under the payload: `G + W x`, with `x` H's own
+/// input (the normalised openings over the horizon and the normalised history, plus a bias) and
+/// `W` fitted by ridge regression on the residuals of the whole run, with hindsight. If this
+/// ceiling is low the residual does not depend (linearly) on what H sees, and no online model
+/// of that size learns much in one run; if it is high and H is far below it, H is the problem.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct HindsightLinear {
+    /// G alone, every window tick.
+    pub offline: JointArmse,
+    /// `G + W x`, `W` fitted on every window tick and scored on the same ticks.
+    pub in_sample: JointArmse,
+    /// G alone on the second half of the run.
+    pub second_half_offline: JointArmse,
+    /// `G + W x`, `W` fitted on the first half, scored on the second.
+    pub second_half: JointArmse,
+}
+
+/// [`HindsightLinear`] on `traj`, ridge `lambda` (on the normalised features).
+#[must_use]
+pub fn hindsight_linear(model: &Ssmp, traj: &Trajectory, lambda: f64) -> HindsightLinear {
+    use nalgebra::DMatrix;
+    let (h, n) = (model.history_len, model.horizon);
+    let n3 = JOINTS * n;
+    let feat = model.up + CELL_DIM * h + 1;
+    let ticks: Vec<usize> = traj.window_ticks(h, n).collect();
+    let m = ticks.len();
+    if m < 2 * feat.min(64) {
+        return HindsightLinear::default();
+    }
+    let mut ws = SsmpWorkspace::new(model);
+    let mut u = vec![0.0f32; INPUT_DIM * n];
+    let mut dq = vec![0.0f32; n3];
+    let mut cell = [0.0f32; CELL_PAD];
+    let mut actual = vec![0.0f32; n3];
+    let mut target = vec![0.0f32; model.op];
+    let mut x = DMatrix::<f64>::zeros(m, feat);
+    let mut r = DMatrix::<f64>::zeros(m, n3);
+    let mut zg = DMatrix::<f64>::zeros(m, n3);
+    for (k, &t) in ticks.iter().enumerate() {
+        future_at(traj, t, n, &mut u);
+        model.predict(cells_at(traj, t, h), &u, &mut ws, &mut dq);
+        for i in 0..model.up {
+            x[(k, i)] = f64::from(ws.u_norm[i]);
+        }
+        for (c, src) in cells_at(traj, t, h).iter().enumerate() {
+            model.normalize_cell(src, &mut cell);
+            for (d, v) in cell[..CELL_DIM].iter().enumerate() {
+                x[(k, model.up + c * CELL_DIM + d)] = f64::from(*v);
+            }
+        }
+        x[(k, feat - 1)] = 1.0;
+        let q0 = traj.q(t - 1);
+        for i in 0..n {
+            let q = traj.q(t + 1 + i);
+            for j in 0..JOINTS {
+                actual[i * JOINTS + j] = q[j] - q0[j];
+            }
+        }
+        model.normalize_output(&actual, &mut target);
+        for i in 0..n3 {
+            zg[(k, i)] = f64::from(ws.tape.out[i]);
+            r[(k, i)] = f64::from(target[i]) - zg[(k, i)];
+        }
+    }
+    let fit = |rows: core::ops::Range<usize>| -> Option<DMatrix<f64>> {
+        let xa = x.rows(rows.start, rows.len());
+        let ra = r.rows(rows.start, rows.len());
+        let mut a = xa.transpose() * xa;
+        for i in 0..feat - 1 {
+            a[(i, i)] += lambda;
+        }
+        a.cholesky().map(|c| c.solve(&(xa.transpose() * ra)))
+    };
+    let score = |rows: core::ops::Range<usize>, w: Option<&DMatrix<f64>>| -> JointArmse {
+        let mut z = vec![0.0f32; n3];
+        let mut d = vec![0.0f32; n3];
+        let series = rows
+            .map(|k| {
+                let corr = w.map(|w| x.row(k) * w);
+                for i in 0..n3 {
+                    let c = corr.as_ref().map_or(0.0, |c| c[(0, i)]);
+                    z[i] = (zg[(k, i)] + c) as f32;
+                }
+                model.denormalize_output(&z, &mut d);
+                let q0 = traj.q(ticks[k] - 1);
+                let p: Vec<f32> = (0..n3).map(|i| d[i] + q0[i % JOINTS]).collect();
+                (ticks[k], horizon_rmse(traj, ticks[k], &p, n))
+            })
+            .collect();
+        JointArmse::from_series(series)
+    };
+    let half = m / 2;
+    let w_all = fit(0..m);
+    let w_first = fit(0..half);
+    HindsightLinear {
+        offline: score(0..m, None),
+        in_sample: score(0..m, w_all.as_ref()),
+        second_half_offline: score(half..m, None),
+        second_half: score(half..m, w_first.as_ref()),
+    }
+}

@@ -28,7 +28,8 @@ use controller::model::{JOINTS, Ssmp, SsmpWeights};
 use controller::train::baseline::StepMlp;
 use controller::train::data::{Trajectory, compensate_dead_zone};
 use controller::train::eval::{
-    JointArmse, baseline_predictions, horizon_rmse, hybrid_armse, ssmp_predictions,
+    JointArmse, baseline_predictions, hindsight_linear, horizon_rmse, hybrid_armse,
+    ssmp_predictions,
 };
 use drivers::link::ModeRequest;
 use serde_json::{Value, json};
@@ -358,7 +359,16 @@ pub struct Mismatch {
     /// ARMSE decrease (%) of G plus its mean error per output: what a constant offset, the
     /// simplest thing H could learn, would give with hindsight.
     pub offset_decrease: [f64; 3],
+    /// ARMSE decrease (%) of G plus a linear function of H's input fitted on the whole run
+    /// with hindsight (ridge, [`LINEAR_RIDGE`]): the ceiling of a linear H.
+    pub linear_in_sample_decrease: [f64; 3],
+    /// The same fitted on the first half of the run and scored on the second: what a linear
+    /// H that had learned perfectly from the first half would give.
+    pub linear_second_half_decrease: [f64; 3],
 }
+
+/// Ridge of the hindsight linear fit, on the normalised features.
+pub const LINEAR_RIDGE: f64 = 10.0;
 
 /// [`Mismatch`] of G on `ho` (scored ticks).
 #[must_use]
@@ -390,10 +400,17 @@ pub fn mismatch(model: &Ssmp, ho: &HeldOut) -> Mismatch {
         .collect();
     let off = scored_armse(&series_of(&preds, &ho.traj, n), &ho.scored);
     let cor = scored_armse(&series_of(&corrected, &ho.traj, n), &ho.scored);
+    let lin = hindsight_linear(model, &ho.traj, LINEAR_RIDGE);
+    let decrease = |a: &JointArmse, b: &JointArmse| {
+        let (a, b) = (scored_armse(a, &ho.scored), scored_armse(b, &ho.scored));
+        [0, 1, 2].map(|j| 100.0 * (1.0 - b[j] / a[j]))
+    };
     Mismatch {
         mean_n: [0, 1, 2].map(|j| mean[(n - 1) * JOINTS + j]),
         rms_n: sq.map(|v| (v / cnt).sqrt()),
         offset_decrease: [0, 1, 2].map(|j| 100.0 * (1.0 - cor[j] / off[j])),
+        linear_in_sample_decrease: decrease(&lin.offline, &lin.in_sample),
+        linear_second_half_decrease: decrease(&lin.second_half_offline, &lin.second_half),
     }
 }
 
@@ -915,17 +932,17 @@ pub fn markdown(res: &EvalResults, m: &SsmpWeights, opts: &EvalOptions) -> Strin
     if !res.mismatch.is_empty() {
         let _ = writeln!(
             s,
-            "\nHow systematic the offline model's error under the payload is (actual minus predicted, rad; the last column is the decrease a constant correction fitted in hindsight would give: if it is small, the mismatch depends on the motion and H must learn that dependence online):\n"
+            "\nHow systematic the offline model's error under the payload is (actual minus predicted, rad), and what corrections fitted in hindsight would give (ARMSE decrease swing / boom / arm): a constant per output; a linear function of H's own input (ridge {LINEAR_RIDGE}) fitted on the whole run and scored on it, the ceiling of a linear H; the same fitted on the first half and scored on the second, what a linear H that had learned the first half perfectly would give. If the ceilings are low, the mismatch does not depend on what H sees in a way one run can teach:\n"
         );
         let _ = writeln!(
             s,
-            "| trajectory | mean error at step N swing / boom / arm | RMS at step N | constant-correction decrease |"
+            "| trajectory | mean error at step N swing / boom / arm | RMS at step N | constant correction | linear, whole run | linear, 1st half → 2nd |"
         );
-        let _ = writeln!(s, "|---|---|---|---|");
+        let _ = writeln!(s, "|---|---|---|---|---|---|");
         for (label, m) in &res.mismatch {
             let _ = writeln!(
                 s,
-                "| {label} | {} / {} / {} | {} / {} / {} | {:.0} % / {:.0} % / {:.0} % |",
+                "| {label} | {} / {} / {} | {} / {} / {} | {:.0} % / {:.0} % / {:.0} % | {:.0} % / {:.0} % / {:.0} % | {:.0} % / {:.0} % / {:.0} % |",
                 e(m.mean_n[0]),
                 e(m.mean_n[1]),
                 e(m.mean_n[2]),
@@ -934,7 +951,13 @@ pub fn markdown(res: &EvalResults, m: &SsmpWeights, opts: &EvalOptions) -> Strin
                 e(m.rms_n[2]),
                 m.offset_decrease[0],
                 m.offset_decrease[1],
-                m.offset_decrease[2]
+                m.offset_decrease[2],
+                m.linear_in_sample_decrease[0],
+                m.linear_in_sample_decrease[1],
+                m.linear_in_sample_decrease[2],
+                m.linear_second_half_decrease[0],
+                m.linear_second_half_decrease[1],
+                m.linear_second_half_decrease[2]
             );
         }
     }
@@ -997,7 +1020,7 @@ pub fn to_json(res: &EvalResults, m: &SsmpWeights) -> Value {
         "prediction": res.prediction.iter().map(|(l, b, o)| json!({"trajectory": l, "baseline": b.as_ref().map(j3), "ssmp": j3(o)})).collect::<Vec<_>>(),
         "grid": res.grid.iter().map(|((h, n), a)| json!({"h": h, "N": n, "armse": j3(a)})).collect::<Vec<_>>(),
         "hybrid": res.hybrid.iter().map(|(l, o, h)| json!({"gear": l, "offline": j3(o), "hybrid": j3(h)})).collect::<Vec<_>>(),
-        "loaded_mismatch": res.mismatch.iter().map(|(l, m)| json!({"trajectory": l, "mean_error_step_n": j3(&m.mean_n), "rms_step_n": j3(&m.rms_n), "constant_correction_decrease_percent": j3(&m.offset_decrease)})).collect::<Vec<_>>(),
+        "loaded_mismatch": res.mismatch.iter().map(|(l, m)| json!({"trajectory": l, "mean_error_step_n": j3(&m.mean_n), "rms_step_n": j3(&m.rms_n), "constant_correction_decrease_percent": j3(&m.offset_decrease), "linear_whole_run_decrease_percent": j3(&m.linear_in_sample_decrease), "linear_first_to_second_half_decrease_percent": j3(&m.linear_second_half_decrease)})).collect::<Vec<_>>(),
         "online_grid": res.online.iter().enumerate().map(|(i, row)| json!({"loops": GRID_LOOPS[i], "arm_decrease_percent": GRID_RATES.iter().zip(row).map(|(r, d)| json!({"learning_rate": r, "decrease": d})).collect::<Vec<_>>()})).collect::<Vec<_>>(),
         "ticks": res.ticks.iter().map(|(l, t, k)| json!({"trajectory": l, "ticks": t, "scored": k})).collect::<Vec<_>>(),
         "plots": res.plots.iter().map(|p| p.display().to_string()).collect::<Vec<_>>(),
