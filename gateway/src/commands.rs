@@ -128,6 +128,7 @@ fn counter_rows(c: &Counters) -> Vec<(&'static str, u64)> {
         ("link_dropped_stale", c.link_dropped[2]),
         ("link_dropped_malformed", c.link_dropped[3]),
         ("link_dropped_disabled", c.link_dropped[4]),
+        ("link_dropped_out_of_order", c.link_dropped[5]),
         ("telemetry_sent", c.telemetry_sent),
         ("controller_steps", c.controller_steps),
         ("controller_failures", c.controller_failures),

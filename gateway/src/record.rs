@@ -259,13 +259,14 @@ pub enum LinkDrop {
     Tag,
     /// Sequence number already seen or left of the window.
     Replayed,
-    /// Older than `link.max_age_ms`, or from the future, or from an evicted session, or a
-    /// command older than the last accepted one.
+    /// Older than `link.max_age_ms`, or from the future, or from an evicted session.
     Stale,
     /// Bad length, magic, version, suite, kind or body.
     Malformed,
     /// The link is disabled in the config, or no key is loaded.
     Disabled,
+    /// A goal or mode request older than the last accepted command (delivered out of order).
+    OutOfOrder,
 }
 
 /// What happened on the link.

@@ -684,6 +684,27 @@ fn link_loss_latches_the_safe_state() {
 }
 
 #[test]
+fn a_goal_delivered_after_a_newer_command_is_dropped_as_out_of_order() {
+    let (mut sim, _log, mut st) = link_case(Fault::LinkRejects, 0);
+    // A second station sealed a goal 50 ms before the first one's stop; the network delivers
+    // the stop first.
+    let mut other = Station::new(78);
+    let t = sim.now_ns();
+    let mut late_goal = other.seal(&LinkMessage::Goal(far_goal()), t - 50 * MS);
+    let mut stop = st.seal(&LinkMessage::Mode(ModeRequest::Stop), t);
+    let (g, out) = sim.gateway_and_outputs();
+    g.handle_link(t, &mut stop, out);
+    g.handle_link(t, &mut late_goal, out);
+    let c = *g.counters();
+    assert_eq!(
+        c.link_dropped[gateway::record::LinkDrop::OutOfOrder as usize],
+        1
+    );
+    assert_eq!(c.link_drops(), 1, "{:?}", c.link_dropped);
+    assert_eq!(c.link_accepted, 13);
+}
+
+#[test]
 fn forged_and_replayed_datagrams_are_dropped_counted_and_trip() {
     let cfg = link_cfg();
     let (mut sim, mut log, mut st) = link_case(Fault::LinkRejects, 0);

@@ -120,8 +120,9 @@ pub struct Counters {
     pub can_tx: u64,
     /// Datagrams accepted.
     pub link_accepted: u64,
-    /// Datagrams dropped, by [`LinkDrop`] (tag, replayed, stale, malformed, disabled).
-    pub link_dropped: [u64; 5],
+    /// Datagrams dropped, by [`LinkDrop`] (tag, replayed, stale, malformed, disabled, out of
+    /// order).
+    pub link_dropped: [u64; 6],
     /// Telemetry datagrams sealed.
     pub telemetry_sent: u64,
     /// Controller steps.
@@ -235,10 +236,10 @@ fn drop_reason(e: &LinkError) -> LinkDrop {
     match e {
         LinkError::Tag => LinkDrop::Tag,
         LinkError::Replayed(_) => LinkDrop::Replayed,
-        LinkError::Stale { .. }
-        | LinkError::Future { .. }
-        | LinkError::OldSession(_)
-        | LinkError::Superseded { .. } => LinkDrop::Stale,
+        LinkError::Stale { .. } | LinkError::Future { .. } | LinkError::OldSession(_) => {
+            LinkDrop::Stale
+        }
+        LinkError::Superseded { .. } => LinkDrop::OutOfOrder,
         _ => LinkDrop::Malformed,
     }
 }

@@ -213,6 +213,7 @@ const fn drop_name(d: LinkDrop) -> &'static str {
         LinkDrop::Stale => "stale",
         LinkDrop::Malformed => "malformed",
         LinkDrop::Disabled => "disabled",
+        LinkDrop::OutOfOrder => "out_of_order",
     }
 }
 

@@ -252,7 +252,7 @@ pub fn schema(name: &str) -> Option<Value> {
                 ("age_ms", num("receive minus send time, ms")),
                 (
                     "reason",
-                    json!({"type": "string", "enum": ["tag", "replayed", "stale", "malformed", "disabled"]}),
+                    json!({"type": "string", "enum": ["tag", "replayed", "stale", "malformed", "disabled", "out_of_order"]}),
                 ),
                 ("len", int("datagram length, bytes")),
             ],
