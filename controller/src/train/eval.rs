@@ -69,6 +69,36 @@ fn future_at(traj: &Trajectory, t: usize, n: usize, u: &mut [f32]) {
     }
 }
 
+/// H's input at `t` after `model.predict` filled `ws.u_norm`: the normalised openings, then
+/// the normalised history cells from `hist_offset` on.
+fn h_input(
+    model: &Ssmp,
+    traj: &Trajectory,
+    t: usize,
+    ws: &SsmpWorkspace,
+    hist_offset: usize,
+    x: &mut [f32],
+) {
+    let mut cell = [0.0f32; CELL_PAD];
+    x[..model.up].copy_from_slice(&ws.u_norm[..model.up]);
+    for (c, src) in cells_at(traj, t, model.history_len).iter().enumerate() {
+        model.normalize_cell(src, &mut cell);
+        let at = hist_offset + c * CELL_DIM;
+        x[at..at + CELL_DIM].copy_from_slice(&cell[..CELL_DIM]);
+    }
+}
+
+/// The actual change `q(t + 1 + i) - q(t - 1)` over the horizon of tick `t` (`3N`).
+fn actual_change(traj: &Trajectory, t: usize, n: usize, out: &mut [f32]) {
+    let q0 = traj.q(t - 1);
+    for i in 0..n {
+        let q = traj.q(t + 1 + i);
+        for j in 0..JOINTS {
+            out[i * JOINTS + j] = q[j] - q0[j];
+        }
+    }
+}
+
 /// Offline SSMP predictions (absolute angles, `3N`) at every window tick of `traj`; also
 /// returns the ticks.
 #[must_use]
@@ -173,7 +203,6 @@ pub fn hybrid_armse(
     let mut dq = vec![0.0f32; n3];
     let inp = h_model.input_len();
     let up = h_model.history_offset();
-    let mut cell = [0.0f32; CELL_PAD];
     // Per tick: H's input x(t) and G's normalised output, kept until the horizon is known.
     let ticks: Vec<usize> = traj.window_ticks(h, n).collect();
     let mut xs: Vec<Vec<f32>> = Vec::with_capacity(ticks.len());
@@ -188,23 +217,12 @@ pub fn hybrid_armse(
         future_at(traj, t, n, &mut u);
         model.predict(cells_at(traj, t, h), &u, &mut ws, &mut dq);
         let mut x = vec![0.0f32; inp];
-        x[..model.up].copy_from_slice(&ws.u_norm[..model.up]);
-        for (c, src) in cells_at(traj, t, h).iter().enumerate() {
-            model.normalize_cell(src, &mut cell);
-            x[up + c * CELL_DIM..up + (c + 1) * CELL_DIM].copy_from_slice(&cell[..CELL_DIM]);
-        }
+        h_input(model, traj, t, &ws, up, &mut x);
         zg.push(ws.tape.out[..n3].to_vec());
         xs.push(x);
         // The horizon of tick t - N is complete: its residual becomes a sample.
         if k >= n && ticks[k - n] + n == t {
-            let s = ticks[k - n];
-            let q0 = traj.q(s - 1);
-            for i in 0..n {
-                let q = traj.q(s + 1 + i);
-                for j in 0..JOINTS {
-                    actual[i * JOINTS + j] = q[j] - q0[j];
-                }
-            }
+            actual_change(traj, ticks[k - n], n, &mut actual);
             model.normalize_output(&actual, &mut target);
             for i in 0..n3 {
                 target[i] -= zg[k - n][i];
@@ -270,7 +288,7 @@ pub fn hindsight_linear(model: &Ssmp, traj: &Trajectory, lambda: f64) -> Hindsig
     let mut ws = SsmpWorkspace::new(model);
     let mut u = vec![0.0f32; INPUT_DIM * n];
     let mut dq = vec![0.0f32; n3];
-    let mut cell = [0.0f32; CELL_PAD];
+    let mut xk = vec![0.0f32; feat - 1];
     let mut actual = vec![0.0f32; n3];
     let mut target = vec![0.0f32; model.op];
     let mut x = DMatrix::<f64>::zeros(m, feat);
@@ -279,23 +297,12 @@ pub fn hindsight_linear(model: &Ssmp, traj: &Trajectory, lambda: f64) -> Hindsig
     for (k, &t) in ticks.iter().enumerate() {
         future_at(traj, t, n, &mut u);
         model.predict(cells_at(traj, t, h), &u, &mut ws, &mut dq);
-        for i in 0..model.up {
-            x[(k, i)] = f64::from(ws.u_norm[i]);
-        }
-        for (c, src) in cells_at(traj, t, h).iter().enumerate() {
-            model.normalize_cell(src, &mut cell);
-            for (d, v) in cell[..CELL_DIM].iter().enumerate() {
-                x[(k, model.up + c * CELL_DIM + d)] = f64::from(*v);
-            }
+        h_input(model, traj, t, &ws, model.up, &mut xk);
+        for (i, v) in xk.iter().enumerate() {
+            x[(k, i)] = f64::from(*v);
         }
         x[(k, feat - 1)] = 1.0;
-        let q0 = traj.q(t - 1);
-        for i in 0..n {
-            let q = traj.q(t + 1 + i);
-            for j in 0..JOINTS {
-                actual[i * JOINTS + j] = q[j] - q0[j];
-            }
-        }
+        actual_change(traj, t, n, &mut actual);
         model.normalize_output(&actual, &mut target);
         for i in 0..n3 {
             zg[(k, i)] = f64::from(ws.tape.out[i]);
