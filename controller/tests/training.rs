@@ -7,9 +7,11 @@
 // Index loops mirror the equations (joints, horizon steps).
 #![allow(clippy::needless_range_loop)]
 
+use std::sync::OnceLock;
+
 use controller::config::OnlineConfig;
 use controller::kernels::Isa;
-use controller::model::{CELL_DIM, JOINTS, Ssmp};
+use controller::model::{CELL_DIM, JOINTS, Ssmp, SsmpWeights};
 use controller::rng::SplitMix64;
 use controller::train::baseline::{BaselineSpec, train_baseline};
 use controller::train::data::{Trajectory, split_by_trajectory};
@@ -226,12 +228,21 @@ fn baseline_trains_and_rolls() {
     assert!(e.contains("baseline.json"), "{e}");
 }
 
+/// The SSMP trained on the unit-gain plant that the load-change tests start from; trained once
+/// (training is deterministic for its seed) and shared by those tests.
+fn unit_gain_model() -> &'static SsmpWeights {
+    static WEIGHTS: OnceLock<SsmpWeights> = OnceLock::new();
+    WEIGHTS.get_or_init(|| {
+        let trajs: Vec<Trajectory> = (0..6).map(|s| synthetic(1500, s, 1.0)).collect();
+        let (train, val) = split_by_trajectory(trajs, 0.2, 3);
+        let (w, _) = train_ssmp(&spec(8, 5, 32), &train, &val, &cfg(300, 9), &mut Silent).unwrap();
+        w
+    })
+}
+
 #[test]
 fn hybrid_learns_a_changed_plant() {
-    let trajs: Vec<Trajectory> = (0..6).map(|s| synthetic(1500, s, 1.0)).collect();
-    let (train, val) = split_by_trajectory(trajs, 0.2, 3);
-    let (w, _) = train_ssmp(&spec(8, 5, 32), &train, &val, &cfg(300, 9), &mut Silent).unwrap();
-    let model = Ssmp::new(&w, Isa::detect());
+    let model = Ssmp::new(unit_gain_model(), Isa::detect());
     // The plant with 30 % less valve gain (a heavy load).
     let loaded = synthetic(2000, 55, 0.7);
     let online = OnlineConfig {
@@ -252,10 +263,7 @@ fn hybrid_learns_a_changed_plant() {
 
 #[test]
 fn a_hindsight_linear_fit_removes_a_gain_change() {
-    let trajs: Vec<Trajectory> = (0..6).map(|s| synthetic(1500, s, 1.0)).collect();
-    let (train, val) = split_by_trajectory(trajs, 0.2, 3);
-    let (w, _) = train_ssmp(&spec(8, 5, 32), &train, &val, &cfg(300, 9), &mut Silent).unwrap();
-    let model = Ssmp::new(&w, Isa::detect());
+    let model = Ssmp::new(unit_gain_model(), Isa::detect());
     // 30 % less valve gain: at a fixed gear the residual is linear in the openings. 6000 ticks,
     // so that the first half sees every gear (measured: 71 / 70 / 79 % whole run, 58 / 48 / 73 %
     // first half to second).
