@@ -11,16 +11,26 @@
 
 use std::io;
 use std::sync::Arc;
-use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::atomic::{AtomicI64, AtomicU64, Ordering};
 use std::time::{Instant, SystemTime, UNIX_EPOCH};
 
 /// UNIX time (ns) that simulated time 0 maps to: 2026-01-01T00:00:00Z, so link timestamps in
 /// simulation look like real ones.
 pub const SIM_EPOCH_UNIX_NS: u64 = 1_767_225_600_000_000_000;
 
-/// A handle on simulated time; clones share it.
+#[derive(Debug, Default)]
+struct SimInner {
+    /// Simulated monotonic time, ns.
+    mono: AtomicU64,
+    /// How far the simulated wall clock has been stepped (NTP, `date -s`), ns.
+    wall_step: AtomicI64,
+}
+
+/// A handle on simulated time; clones share it. Besides the monotonic counter it holds a
+/// simulated wall clock (UNIX time) that starts at [`SIM_EPOCH_UNIX_NS`] and that a test can
+/// step ([`SimTime::step_wall_ns`]) the way NTP or an operator steps `CLOCK_REALTIME`.
 #[derive(Debug, Clone, Default)]
-pub struct SimTime(Arc<AtomicU64>);
+pub struct SimTime(Arc<SimInner>);
 
 impl SimTime {
     /// Simulated time 0.
@@ -32,17 +42,32 @@ impl SimTime {
     /// Current simulated time, ns.
     #[must_use]
     pub fn now_ns(&self) -> u64 {
-        self.0.load(Ordering::Acquire)
+        self.0.mono.load(Ordering::Acquire)
     }
 
     /// Sets the time (never backwards: an earlier value is ignored).
     pub fn set_ns(&self, t_ns: u64) {
-        self.0.fetch_max(t_ns, Ordering::AcqRel);
+        self.0.mono.fetch_max(t_ns, Ordering::AcqRel);
     }
 
     /// Advances the time by `dt_ns` (a test's "the step took this long").
     pub fn advance_ns(&self, dt_ns: u64) {
-        self.0.fetch_add(dt_ns, Ordering::AcqRel);
+        self.0.mono.fetch_add(dt_ns, Ordering::AcqRel);
+    }
+
+    /// Steps the simulated wall clock by `dt_ns` (negative: back), leaving monotonic time
+    /// alone: what an NTP step or `date -s` does to `CLOCK_REALTIME`.
+    pub fn step_wall_ns(&self, dt_ns: i64) {
+        self.0.wall_step.fetch_add(dt_ns, Ordering::AcqRel);
+    }
+
+    /// The simulated wall clock now, UNIX ns.
+    #[must_use]
+    pub fn wall_now_ns(&self) -> u64 {
+        let step = self.0.wall_step.load(Ordering::Acquire);
+        SIM_EPOCH_UNIX_NS
+            .saturating_add(self.now_ns())
+            .saturating_add_signed(step)
     }
 }
 
@@ -109,7 +134,10 @@ impl Clock {
         }
     }
 
-    /// UNIX time (ns) of monotonic time `mono_ns`.
+    /// UNIX time (ns) of monotonic time `mono_ns` by the mapping read at start-up. For log
+    /// timestamps only (they must stay monotonic and consistent within a file); never for
+    /// liveness or for judging a datagram's age, which use [`Clock::unix_now_ns`] and
+    /// [`Clock::mono_from_unix`].
     #[must_use]
     pub const fn unix_ns(&self, mono_ns: u64) -> u64 {
         match &self.source {
@@ -118,6 +146,37 @@ impl Clock {
             } => unix_at_origin_ns.saturating_add(mono_ns),
             Source::Simulated(_) => SIM_EPOCH_UNIX_NS.saturating_add(mono_ns),
         }
+    }
+
+    /// The wall clock now, UNIX ns: what the station stamps its datagrams with, so the
+    /// link's age check compares against this.
+    #[must_use]
+    pub fn unix_now_ns(&self) -> u64 {
+        match &self.source {
+            Source::Monotonic { .. } => unix_now_ns(),
+            Source::Simulated(t) => t.wall_now_ns(),
+        }
+    }
+
+    /// A wall-clock (UNIX ns) receive timestamp, such as the kernel's `SO_TIMESTAMP`, on this
+    /// clock's monotonic scale.
+    ///
+    /// Why a *live* offset (both clocks read now, back to back) and not the one read at
+    /// start-up: SocketCAN's `SO_TIMESTAMP` is `CLOCK_REALTIME`, which NTP or an operator may
+    /// step at any time. With a frozen offset every frame after a step back of 1 s looks 1 s
+    /// old (a false sensor timeout, and a reset refused until restart) and after a step
+    /// forward of 300 ms looks 300 ms younger than it is (every 50 ms timeout silently
+    /// becomes 350 ms). The live offset is exact for every frame stamped and converted on the
+    /// same side of a step; the few frames in flight across a step come out wrong by the
+    /// step, which is why the estimator accepts a converted stamp only within a short window
+    /// before the monotonic handling time and uses the handling time otherwise
+    /// (`Estimator::sample_time`): liveness never depends on the wall clock.
+    #[must_use]
+    pub fn mono_from_unix(&self, unix_ns: u64) -> u64 {
+        let mono = i128::from(self.now_ns());
+        let wall = i128::from(self.unix_now_ns());
+        let t = mono - (wall - i128::from(unix_ns));
+        u64::try_from(t.max(0)).unwrap_or(u64::MAX)
     }
 }
 
@@ -192,6 +251,13 @@ mod tests {
         assert_eq!(c.now_ns(), 5_020);
         assert_eq!(c.unix_ns(1), SIM_EPOCH_UNIX_NS + 1);
         assert!(!c.is_real_time());
+        // A wall-clock step moves the live wall clock and the conversion of wall stamps,
+        // never monotonic time.
+        t.step_wall_ns(-1_000_000_000);
+        assert_eq!(c.now_ns(), 5_020);
+        assert_eq!(c.unix_now_ns(), SIM_EPOCH_UNIX_NS + 5_020 - 1_000_000_000);
+        assert_eq!(c.mono_from_unix(c.unix_now_ns() - 20), 5_000);
+        assert_eq!(c.mono_from_unix(0), 0);
     }
 
     #[test]

@@ -231,6 +231,7 @@ pub struct Estimator {
     a_window_ns: u64,
     min_samples: u32,
     use_kernel_ts: bool,
+    kernel_ts_max_lag_ns: u64,
     compensate_latency: bool,
     jump_noise_rad: f64,
     rate_margin: f64,
@@ -292,6 +293,12 @@ impl Estimator {
             a_window_ns: u64::from(s.acceleration_window_ms) * MS,
             min_samples: s.min_samples,
             use_kernel_ts: s.use_kernel_timestamps,
+            kernel_ts_max_lag_ns: u64::from(
+                s.boom_timeout_ms
+                    .min(s.arm_timeout_ms)
+                    .min(s.swing_timeout_ms),
+            ) * MS
+                / 4,
             compensate_latency: s.compensate_latency,
             jump_noise_rad: safety.jump_noise_deg * DEG,
             rate_margin: safety.rate_margin,
@@ -300,9 +307,20 @@ impl Estimator {
         }
     }
 
+    /// The time a sample counts from, for the estimate and for liveness. A kernel stamp is
+    /// used only when it is plausible on the monotonic handling time `now_ns`: not later than
+    /// it, and at most `kernel_ts_max_lag_ns` earlier (a quarter of the shortest sensor
+    /// timeout). Anything else (a frame stamped across a wall-clock step, a shell that
+    /// converted with a stale offset) counts from `now_ns`: at worst the sample is judged
+    /// fresher by the backlog, never older, so a clock step can neither trip a false timeout
+    /// nor widen one.
     fn sample_time(&self, now_ns: u64, kernel_ts_ns: Option<u64>) -> u64 {
         match kernel_ts_ns {
-            Some(k) if self.use_kernel_ts => k,
+            Some(k)
+                if self.use_kernel_ts && k <= now_ns && now_ns - k <= self.kernel_ts_max_lag_ns =>
+            {
+                k
+            }
             _ => now_ns,
         }
     }

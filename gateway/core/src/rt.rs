@@ -320,11 +320,6 @@ pub enum Exit {
     PeerGone,
 }
 
-/// Converts a receive timestamp (UNIX ns) to the core's monotonic scale.
-fn to_mono(unix_ns: u64, unix_at_zero: u64) -> u64 {
-    unix_ns.saturating_sub(unix_at_zero)
-}
-
 /// Sends what the core produced and queues its records (the core logs its own frames as
 /// `CanTx` records, so the frames are not logged again here).
 fn drain(out: &mut Outputs, io: &mut RtIo, stats: &mut RtStats) {
@@ -389,7 +384,6 @@ fn on_rx(
     out: &mut Outputs,
     stats: &mut RtStats,
     ev: io::Result<Option<RxEvent>>,
-    unix_at_zero: u64,
     rx: &mut RxState,
 ) -> Option<Exit> {
     let now_ns = gw.clock().now_ns();
@@ -398,10 +392,14 @@ fn on_rx(
             frame,
             kernel_ts_ns,
         })) => {
-            let ts = kernel_ts_ns.map(|t| to_mono(t, unix_at_zero));
+            // The kernel's stamp is CLOCK_REALTIME: converted with the live offset (see
+            // `Clock::mono_from_unix`), then the handling time read after it, so a frame is
+            // never stamped later than it is handled.
+            let ts = kernel_ts_ns.map(|t| gw.clock().mono_from_unix(t));
+            let now_ns = gw.clock().now_ns().max(now_ns);
             gw.handle_can(now_ns, 0, &frame, ts, out);
             if let Some(t) = kernel_ts_ns {
-                let done = gw.clock().unix_ns(gw.clock().now_ns());
+                let done = gw.clock().unix_now_ns();
                 stats.rx_to_handled.record(done.saturating_sub(t));
             }
             rx.reported_down = false;
@@ -446,7 +444,6 @@ pub async fn run(
     stats: &mut RtStats,
     shutdown: impl Future<Output = ()>,
 ) -> Result<Exit, GatewayError> {
-    let unix_at_zero = gw.clock().unix_ns(0);
     let mut ticker = Ticker::new(period_ns).map_err(|e| crate::error::context("timerfd", e))?;
     let mut rx = RxState::default();
     tokio::pin!(shutdown);
@@ -470,7 +467,7 @@ pub async fn run(
                 if rx.backoff_until.is_none() {
                     for _ in 0..MAX_FRAMES_BEFORE_TICK {
                         let Some(ev) = poll_once(io.transport.recv()).await else { break };
-                        if let Some(exit) = on_rx(gw, io, out, stats, ev, unix_at_zero, &mut rx) {
+                        if let Some(exit) = on_rx(gw, io, out, stats, ev, &mut rx) {
                             break 'outer exit;
                         }
                     }
@@ -501,7 +498,7 @@ pub async fn run(
                 drain(out, io, stats);
             }
             ev = io.transport.recv(), if rx_ready => {
-                if let Some(exit) = on_rx(gw, io, out, stats, ev, unix_at_zero, &mut rx) {
+                if let Some(exit) = on_rx(gw, io, out, stats, ev, &mut rx) {
                     break exit;
                 }
                 drain(out, io, stats);

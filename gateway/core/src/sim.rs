@@ -133,6 +133,7 @@ pub struct Simulation {
     period_ns: u64,
     dt_ns: u64,
     rx_filter: Option<RxFilter>,
+    realtime_stamps: bool,
     tick_wall_ns: Vec<u64>,
     wall_ns: u64,
 }
@@ -218,6 +219,7 @@ impl Simulation {
             period_ns: cfg.period_ns(),
             dt_ns: dt_ns.max(1),
             rx_filter: None,
+            realtime_stamps: false,
             tick_wall_ns: Vec::with_capacity(TIMING_CAPACITY),
             wall_ns: 0,
         })
@@ -285,6 +287,23 @@ impl Simulation {
         &self.tick_wall_ns
     }
 
+    /// Receive timestamps like SocketCAN's: on the simulated *wall* clock (which a test can
+    /// step with [`SimTime::step_wall_ns`]), converted to the gateway's monotonic scale by
+    /// [`Clock::mono_from_unix`], the conversion the real-time shell uses. Off by default
+    /// (frames then carry their monotonic send time).
+    pub fn set_realtime_kernel_stamps(&mut self, on: bool) {
+        self.realtime_stamps = on;
+    }
+
+    fn kernel_stamp(&self, ts: u64) -> u64 {
+        if !self.realtime_stamps {
+            return ts;
+        }
+        // The frame is handled at its arrival time.
+        self.time.set_ns(ts);
+        self.gateway.clock().mono_from_unix(self.time.wall_now_ns())
+    }
+
     /// One control period. Records of that period go to `sink`, in order.
     pub fn step(&mut self, sink: &mut dyn FnMut(&Record)) {
         let step_start = Instant::now();
@@ -299,7 +318,8 @@ impl Simulation {
         while let Some((ts, mut f)) = self.bus.recv_gateway() {
             let pass = self.rx_filter.as_mut().is_none_or(|flt| flt(ts, &mut f));
             if pass {
-                self.gateway.handle_can(ts, 0, &f, Some(ts), &mut self.out);
+                let k = self.kernel_stamp(ts);
+                self.gateway.handle_can(ts, 0, &f, Some(k), &mut self.out);
             }
         }
         self.time.set_ns(next);
@@ -337,7 +357,8 @@ impl Simulation {
         }
         while let Some((ts, mut f)) = self.bus.recv_gateway() {
             if self.rx_filter.as_mut().is_none_or(|flt| flt(ts, &mut f)) {
-                self.gateway.handle_can(ts, 0, &f, Some(ts), &mut self.out);
+                let k = self.kernel_stamp(ts);
+                self.gateway.handle_can(ts, 0, &f, Some(k), &mut self.out);
             }
         }
         for r in &self.out.records {

@@ -583,7 +583,7 @@ impl Gateway {
     /// A supervisory-link datagram (decrypted in place when the suite encrypts).
     pub fn handle_link(&mut self, now_ns: u64, datagram: &mut [u8], out: &mut Outputs) {
         let len = u16::try_from(datagram.len()).unwrap_or(u16::MAX);
-        let unix_ns = self.clock.unix_ns(now_ns);
+        let unix_ns = self.clock.unix_now_ns();
         let Some(rx) = self.link_rx.as_mut() else {
             self.counters.link_dropped[LinkDrop::Disabled as usize] += 1;
             out.push_record(Record::Link(LinkRecord {

@@ -552,7 +552,8 @@ impl Gateway {
             goal_id: self.runner.as_ref().map_or(0, TaskRunner::goal_id),
             waypoint: self.runner.as_ref().map_or(0, |r| r.index() as u8),
         };
-        let unix = self.clock.unix_ns(now_ns);
+        // The live wall clock: the station judges the datagram's age on its own wall clock.
+        let unix = self.clock.unix_now_ns();
         let seq = tx.next_seq();
         if let Some(d) =
             Datagram::from_fn(|buf| tx.seal(&LinkMessage::Telemetry(t), unix, buf).ok())
