@@ -56,6 +56,30 @@ pub struct RunReport {
     pub log: Option<LogSummary>,
     /// Why the loop ended.
     pub exit: rt::Exit,
+    /// Faults latched at exit.
+    pub faults: gateway_core::safety::FaultSet,
+}
+
+impl RunReport {
+    /// Why the run must exit non-zero although the loop ended normally: the MCAP log stopped
+    /// (write error, disk full, free-space guard) or `log_failure` was latched.
+    #[must_use]
+    pub fn failure(&self) -> Option<String> {
+        if let Some(l) = &self.log
+            && (l.error.is_some()
+                || l.state
+                    .is_some_and(|s| s != gateway_core::logging::LogState::Ok))
+        {
+            return Some(format!(
+                "the MCAP log {} stopped during the run: {}",
+                l.path.display(),
+                l.error.as_deref().unwrap_or("unknown error")
+            ));
+        }
+        self.faults
+            .contains(gateway_core::safety::Fault::LogFailure)
+            .then(|| "log_failure was latched during the run".to_string())
+    }
 }
 
 /// The counters summary printed at exit, one `name value` per line.
@@ -161,15 +185,18 @@ pub fn run(
     let writer = if cfg.logging.enabled {
         let dir = cfg.resolve_path(&cfg.logging.dir);
         let path = logging::log_path(&dir, "gateway");
-        let w = LogWriter::create(LogOptions {
-            path,
-            compression: cfg.logging.compression,
-            chunk_period_ms: cfg.logging.chunk_period_ms,
-            queue_records: cfg.logging.queue_records as usize,
-            bus_names: vec![cfg.transport.interface.clone()],
-            unix_offset_ns: clock.unix_ns(0),
-            metadata: logging::start_metadata(cfg, "run"),
-        })?;
+        let w = LogWriter::create_guarded(
+            LogOptions {
+                path,
+                compression: cfg.logging.compression,
+                chunk_period_ms: cfg.logging.chunk_period_ms,
+                queue_records: cfg.logging.queue_records as usize,
+                bus_names: vec![cfg.transport.interface.clone()],
+                unix_offset_ns: clock.unix_ns(0),
+                metadata: logging::start_metadata(cfg, "run"),
+            },
+            cfg.logging.min_free_bytes(),
+        )?;
         tracing::info!(path = %w.path().display(), "MCAP log");
         Some(w)
     } else {
@@ -256,6 +283,7 @@ pub fn run(
         None => None,
     };
     Ok(RunReport {
+        faults: gw.faults(),
         counters: *gw.counters(),
         stats,
         transport,

@@ -220,6 +220,11 @@ fn run(cli: Cli) -> Result<()> {
                 report.exit,
                 commands::counters_table(&report)
             );
+            // A run whose log stopped is a failed run (non-zero exit): the record of what
+            // the machine did is incomplete.
+            if let Some(why) = report.failure() {
+                anyhow::bail!("{why}");
+            }
         }
         Cmd::Demo { json, config, out } => {
             let cfg = match &config {

@@ -532,11 +532,6 @@ impl LinkReceiver {
         t_b.copy_from_slice(&header[32..40]);
         let t_send_ns = u64::from_le_bytes(t_b);
         let slot = self.slot(session);
-        if let Some(i) = slot
-            && self.slots[i].as_ref().is_some_and(|s| !s.window.check(seq))
-        {
-            return Err(LinkError::Replayed(seq));
-        }
         let (body, tag) = rest.split_at_mut(body_len);
         // The session's key: from its slot, else derived (once) into the scratch slot.
         let auth = match slot.and_then(|i| self.slots[i].as_ref()) {
@@ -554,6 +549,15 @@ impl LinkReceiver {
             }
         };
         auth.open(seq, header, body, tag)?;
+        // The replay window only after the tag: `Replayed` (like every error below) then
+        // means the datagram is genuinely ours, sent again, which the gateway may treat as an
+        // anomaly worth a trip; a forged header naming an old sequence number is a `Tag`
+        // error, junk anyone can send. The window is still only updated on acceptance.
+        if let Some(i) = slot
+            && self.slots[i].as_ref().is_some_and(|s| !s.window.check(seq))
+        {
+            return Err(LinkError::Replayed(seq));
+        }
         if t_send_ns > now_ns {
             let ahead_ns = t_send_ns - now_ns;
             if ahead_ns > self.limits.max_future_ns {

@@ -615,3 +615,19 @@ fn colliding_session_ids_share_no_keystream_and_one_sessions_secrets_forge_nothi
     assert!(gateway_rx().open(&mut pa.clone(), T0).is_ok());
     assert!(gateway_rx().open(&mut pb.clone(), T0).is_ok());
 }
+
+/// `Replayed` is reported only for a datagram that passed the tag (the gateway may trip on
+/// authenticated anomalies); a forged datagram naming an already-seen sequence number of a
+/// known session is a tag failure, junk anyone can send (issue 13 finding 6).
+#[test]
+fn replayed_means_authenticated_and_a_forged_old_sequence_number_is_a_tag_error() {
+    let mut tx = station(1);
+    let mut rx = gateway_rx();
+    let p = sealed(&mut tx, LinkMessage::Heartbeat { counter: 1 }, T0);
+    assert!(rx.open(&mut p.clone(), T0).is_ok());
+    let mut forged = p.clone();
+    let last = forged.len() - 1;
+    forged[last] ^= 1;
+    assert_eq!(rx.open(&mut forged, T0), Err(LinkError::Tag));
+    assert_eq!(rx.open(&mut p.clone(), T0), Err(LinkError::Replayed(1)));
+}

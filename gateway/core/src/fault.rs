@@ -50,17 +50,25 @@ pub enum Fault {
     ControllerFault = 21,
     /// Link heartbeat silent beyond `safety.link_timeout_ms` while moving under it.
     LinkLoss = 22,
-    /// Too many forged / replayed / stale / malformed datagrams.
+    /// Authenticated anomalies on the link: datagrams that passed the tag under our key but
+    /// were replayed, stale, from the future, from a superseded session or malformed inside,
+    /// `safety.link_rejects_to_trip` of them within `safety.link_reject_window_ms`.
     LinkRejects = 23,
     /// The CAN controller went bus-off.
     BusOff = 24,
     /// Reset-to-start did not reach the start pose in `safety.reset.timeout_s`.
     ResetTimeout = 25,
+    /// Unauthenticated junk (bad tag, malformed, wrong version) above
+    /// `safety.link_flood_rate_per_s` for `safety.link_flood_sustain_s` seconds in a row.
+    LinkFlood = 26,
+    /// The MCAP log stopped: a write error (disk full, I/O error) or the free-space guard
+    /// (`logging.min_free_mb`). No motion without a record of it.
+    LogFailure = 27,
 }
 
 impl Fault {
     /// Every fault, in bit order.
-    pub const ALL: [Fault; 26] = [
+    pub const ALL: [Fault; 28] = [
         Self::BoomSensorTimeout,
         Self::ArmSensorTimeout,
         Self::SwingSensorTimeout,
@@ -87,6 +95,8 @@ impl Fault {
         Self::LinkRejects,
         Self::BusOff,
         Self::ResetTimeout,
+        Self::LinkFlood,
+        Self::LogFailure,
     ];
 
     /// Its bit in [`FaultSet::bits`].
@@ -125,6 +135,8 @@ impl Fault {
             Self::LinkRejects => "link_rejects",
             Self::BusOff => "bus_off",
             Self::ResetTimeout => "reset_timeout",
+            Self::LinkFlood => "link_flood",
+            Self::LogFailure => "log_failure",
         }
     }
 }

@@ -269,6 +269,18 @@ pub enum LinkDrop {
     OutOfOrder,
 }
 
+impl LinkDrop {
+    /// Every reason, in discriminant order.
+    pub const ALL: [Self; 6] = [
+        Self::Tag,
+        Self::Replayed,
+        Self::Stale,
+        Self::Malformed,
+        Self::Disabled,
+        Self::OutOfOrder,
+    ];
+}
+
 /// What happened on the link.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum LinkEvent {
@@ -284,11 +296,16 @@ pub enum LinkEvent {
         age_ns: i64,
     },
     /// A dropped datagram.
+    /// Dropped datagrams, aggregated: at most one record per reason per
+    /// [`crate::core::DROP_RECORD_INTERVAL_NS`], carrying how many were dropped for that
+    /// reason since the previous record (a flood writes a bounded log).
     Dropped {
         /// Why.
         reason: LinkDrop,
-        /// Its length.
+        /// The length of the last one.
         len: u16,
+        /// How many (≥ 1).
+        count: u32,
     },
     /// Heartbeat silence beyond `safety.link_timeout_ms`.
     Timeout,

@@ -473,6 +473,14 @@ pub async fn run(
                     }
                 }
                 let now_ns = gw.clock().now_ns();
+                // A stopped log (write error, free-space guard) is a fault the core latches
+                // (`log_failure`): an atomic load, no allocation.
+                if let Some(log) = &io.log {
+                    let s = log.state();
+                    if s != crate::logging::LogState::Ok {
+                        gw.log_stopped(now_ns, s, out);
+                    }
+                }
                 if t.missed > 0 {
                     let m = u32::try_from(t.missed).unwrap_or(u32::MAX);
                     stats.missed_ticks += t.missed;

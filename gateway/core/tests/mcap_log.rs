@@ -152,6 +152,7 @@ fn tick_records(k: u64, out: &mut Vec<Record>) {
             event: LinkEvent::Dropped {
                 reason: LinkDrop::Replayed,
                 len: 48,
+                count: 3,
             },
         }));
         out.push(Record::Bus(BusRecord {

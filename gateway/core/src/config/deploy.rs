@@ -336,6 +336,19 @@ pub struct LoggingConfig {
     /// Records queued between the tick and the writer thread; beyond it records are dropped
     /// and counted, never blocking the tick.
     pub queue_records: u32,
+    /// Free-space guard (MB; 0: none): a run refuses to start a log with less free in `dir`,
+    /// and closes the log cleanly when less is left during the run; the gateway then latches
+    /// `log_failure` (safe state; a reset re-trips while logging is down) and `gateway run`
+    /// exits non-zero.
+    pub min_free_mb: u32,
+}
+
+impl LoggingConfig {
+    /// `min_free_mb` in bytes.
+    #[must_use]
+    pub const fn min_free_bytes(&self) -> u64 {
+        (self.min_free_mb as u64) << 20
+    }
 }
 
 impl LoggingConfig {
@@ -358,6 +371,12 @@ impl LoggingConfig {
             u64::from(self.queue_records),
             64,
             10_000_000,
+        )?;
+        in_range_u(
+            "logging.min_free_mb",
+            u64::from(self.min_free_mb),
+            0,
+            1_000_000,
         )
     }
 }

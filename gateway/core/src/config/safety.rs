@@ -96,11 +96,19 @@ pub struct SafetyConfig {
     pub max_controller_failures: u32,
     /// Supervisory-link heartbeat timeout (ms) while anything moves under the link's control.
     pub link_timeout_ms: u32,
-    /// Rejected datagrams (forged, replayed, stale, malformed) within `link_reject_window_ms`
-    /// that trip `LinkRejects` (at most 64); 0 only counts them.
+    /// Authenticated anomalies (datagrams that passed the tag under our key but were
+    /// replayed, stale, from the future, from a superseded session or malformed inside)
+    /// within `link_reject_window_ms` that trip `LinkRejects` (at most 64); 0 only counts
+    /// them. Unauthenticated junk never counts here: anyone can send it.
     pub link_rejects_to_trip: u32,
-    /// Window of the reject count (ms).
+    /// Window of the authenticated-anomaly count (ms).
     pub link_reject_window_ms: u32,
+    /// Unauthenticated junk (bad tag, malformed, wrong version or suite) is dropped and
+    /// counted; more than this many in each of `link_flood_sustain_s` consecutive seconds
+    /// trips `LinkFlood` (datagrams per second; 0: never trips, only counts).
+    pub link_flood_rate_per_s: u32,
+    /// Consecutive seconds above `link_flood_rate_per_s` that trip `LinkFlood` (s).
+    pub link_flood_sustain_s: u32,
     /// Output saturation per valve `[swing, boom, arm]` (fraction of full flow).
     pub u_max: [f64; 3],
     /// Output rate limit per valve (full strokes per s).
@@ -222,6 +230,18 @@ impl SafetyConfig {
             u64::from(self.link_reject_window_ms),
             10,
             600_000,
+        )?;
+        in_range_u(
+            "safety.link_flood_rate_per_s",
+            u64::from(self.link_flood_rate_per_s),
+            0,
+            10_000_000,
+        )?;
+        in_range_u(
+            "safety.link_flood_sustain_s",
+            u64::from(self.link_flood_sustain_s),
+            1,
+            60,
         )?;
         for i in 0..3 {
             in_range(&format!("safety.u_max[{i}]"), self.u_max[i], 0.0, 1.0)?;

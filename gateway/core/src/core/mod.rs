@@ -65,6 +65,21 @@ mod tick;
 /// (start-up: the request is made before the first frames arrive).
 pub const REQUEST_WAIT_NS: u64 = 2_000_000_000;
 
+/// At most one `/udp/link` drop record per drop reason per this interval (1 s); it carries the
+/// number of datagrams dropped for that reason since the previous one. The first drop after a
+/// quiet interval is recorded at once; the rest of a burst at the end of the interval
+/// ([`Gateway::tick`]). 200 000 forged datagrams in 4 s write ≤ 6 records, not 200 000.
+pub const DROP_RECORD_INTERVAL_NS: u64 = 1_000_000_000;
+
+/// Drops of one reason not yet recorded.
+#[derive(Debug, Clone, Copy, Default)]
+struct DropLog {
+    pending: u32,
+    len: u16,
+    /// No record for this reason before this time.
+    next_ns: u64,
+}
+
 /// Construction options that are not configuration.
 pub struct GatewayOptions {
     /// The supervisory-link key (read from `[link] key_file` by the shell); `None` drops every
@@ -216,6 +231,9 @@ pub struct Gateway {
     last_link_rx_ns: Option<u64>,
     next_telemetry_ns: u64,
     link_timed_out: bool,
+    drop_log: [DropLog; 6],
+    /// The MCAP log stopped (the shell reports it; see [`Gateway::log_stopped`]).
+    log_stop: Option<crate::logging::LogState>,
 
     learn_pending: bool,
     counters: Counters,
@@ -229,6 +247,18 @@ impl core::fmt::Debug for Gateway {
             .field("counters", &self.counters)
             .finish_non_exhaustive()
     }
+}
+
+/// `true` for the errors the receiver reports only after the tag verified under our key.
+const fn authenticated(e: &LinkError) -> bool {
+    matches!(
+        e,
+        LinkError::Replayed(_)
+            | LinkError::Stale { .. }
+            | LinkError::Future { .. }
+            | LinkError::OldSession(_)
+            | LinkError::Payload(_)
+    )
 }
 
 fn drop_reason(e: &LinkError) -> LinkDrop {
@@ -346,6 +376,8 @@ impl Gateway {
             last_link_rx_ns: None,
             next_telemetry_ns: 0,
             link_timed_out: false,
+            drop_log: [DropLog::default(); 6],
+            log_stop: None,
             learn_pending: false,
             counters: Counters::default(),
         })
@@ -585,14 +617,7 @@ impl Gateway {
         let len = u16::try_from(datagram.len()).unwrap_or(u16::MAX);
         let unix_ns = self.clock.unix_now_ns();
         let Some(rx) = self.link_rx.as_mut() else {
-            self.counters.link_dropped[LinkDrop::Disabled as usize] += 1;
-            out.push_record(Record::Link(LinkRecord {
-                t_ns: now_ns,
-                event: LinkEvent::Dropped {
-                    reason: LinkDrop::Disabled,
-                    len,
-                },
-            }));
+            self.link_dropped(now_ns, LinkDrop::Disabled, len, out);
             return;
         };
         match rx.open(datagram, unix_ns) {
@@ -617,16 +642,67 @@ impl Gateway {
             }
             Err(e) => {
                 let reason = drop_reason(&e);
-                self.counters.link_dropped[reason as usize] += 1;
-                out.push_record(Record::Link(LinkRecord {
-                    t_ns: now_ns,
-                    event: LinkEvent::Dropped { reason, len },
-                }));
-                if let Some(t) = self.supervisor.link_reject(now_ns) {
+                self.link_dropped(now_ns, reason, len, out);
+                // A command superseded by a newer one is ordering between genuine stations,
+                // not an anomaly; everything else that passed the tag is.
+                let anomaly = authenticated(&e);
+                if (anomaly || reason != LinkDrop::OutOfOrder)
+                    && let Some(t) = self.supervisor.link_reject(now_ns, anomaly)
+                {
                     self.trip(now_ns, t, out);
                 }
             }
         }
+    }
+
+    /// Counts a dropped datagram and records it, aggregated (see [`DROP_RECORD_INTERVAL_NS`]).
+    fn link_dropped(&mut self, now_ns: u64, reason: LinkDrop, len: u16, out: &mut Outputs) {
+        self.counters.link_dropped[reason as usize] += 1;
+        let d = &mut self.drop_log[reason as usize];
+        d.pending = d.pending.saturating_add(1);
+        d.len = len;
+        self.flush_drops(now_ns, out);
+    }
+
+    /// Records every reason with drops pending whose interval has passed.
+    pub(super) fn flush_drops(&mut self, now_ns: u64, out: &mut Outputs) {
+        for (i, d) in self.drop_log.iter_mut().enumerate() {
+            if d.pending == 0 || now_ns < d.next_ns {
+                continue;
+            }
+            out.push_record(Record::Link(LinkRecord {
+                t_ns: now_ns,
+                event: LinkEvent::Dropped {
+                    reason: LinkDrop::ALL[i],
+                    len: d.len,
+                    count: d.pending,
+                },
+            }));
+            d.pending = 0;
+            d.next_ns = now_ns.saturating_add(DROP_RECORD_INTERVAL_NS);
+        }
+    }
+
+    /// The shell reports that the MCAP log stopped (a write error, or the free-space guard
+    /// closed it). Latches [`Fault::LogFailure`] at once, and again at every tick while it
+    /// lasts, so an operator reset does not bring motion back without a log: the machine
+    /// stays in the safe state until the gateway is restarted with a working log (design
+    /// decision, see the safety module's table and `logging.min_free_mb`). Idempotent.
+    pub fn log_stopped(&mut self, now_ns: u64, state: crate::logging::LogState, out: &mut Outputs) {
+        if state == crate::logging::LogState::Ok {
+            return;
+        }
+        let first = self.log_stop.is_none();
+        self.log_stop = Some(state);
+        if first || !self.latch.faults().contains(Fault::LogFailure) {
+            self.trip(now_ns, Trip::new(Fault::LogFailure, state.code(), 0.0), out);
+        }
+    }
+
+    /// Why the log stopped, if it did.
+    #[must_use]
+    pub const fn log_state(&self) -> Option<crate::logging::LogState> {
+        self.log_stop
     }
 
     /// A mode request from the local operator (CLI, task file). Applied at the next tick; a

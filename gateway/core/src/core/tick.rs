@@ -30,6 +30,12 @@ impl Gateway {
         if let Some(t) = self.supervisor.valve_feedback(now_ns, &fb, u) {
             self.trip(now_ns, t, out);
         }
+        if let Some(s) = self.log_stop
+            && !self.latch.faults().contains(Fault::LogFailure)
+        {
+            self.trip(now_ns, Trip::new(Fault::LogFailure, s.code(), 0.0), out);
+        }
+        self.flush_drops(now_ns, out);
         let link_in_charge = self.link_enabled
             && matches!(self.mode, Mode::Run | Mode::Collect | Mode::ResetToStart)
             && self.origin == Origin::Link;

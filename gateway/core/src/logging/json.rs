@@ -389,10 +389,11 @@ pub fn link(out: &mut String, r: &LinkRecord) {
                 .i64("age_ns", age_ns)
                 .f64("age_ms", age_ns as f64 * 1e-6);
         }
-        LinkEvent::Dropped { reason, len } => {
+        LinkEvent::Dropped { reason, len, count } => {
             o.str("event", "dropped")
                 .str("reason", drop_name(reason))
-                .u64("len", u64::from(len));
+                .u64("len", u64::from(len))
+                .u64("count", u64::from(count));
         }
         LinkEvent::Timeout => {
             o.str("event", "timeout");

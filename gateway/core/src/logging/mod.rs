@@ -24,7 +24,7 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 pub use metadata::{counter_rows, model_hash, start_metadata, summary_metadata};
-pub use writer::{LogOptions, LogSink, LogSummary, LogWriter};
+pub use writer::{LogGuard, LogOptions, LogSink, LogState, LogSummary, LogTarget, LogWriter};
 
 /// The git commit of the build, if known: `EXCAVATOR_GIT_COMMIT` from the environment
 /// (packaging sets it), else `git rev-parse HEAD` in the directory of the executable (a

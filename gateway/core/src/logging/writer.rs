@@ -8,13 +8,23 @@
 //! most that period. [`LogWriter::finish`] writes the summary section, which makes the file
 //! indexed; a killed process leaves a file without one that linear readers (the mcap CLI's
 //! `cat`, [`super::reader`], Foxglove after `mcap recover`) read up to the last closed chunk.
+//!
+//! # When the disk fills (issue 13 finding 6)
+//! The writer's health is shared with the shell ([`LogSink::state`], [`LogState`]): a write
+//! error (ENOSPC, EIO) marks it [`LogState::WriteFailed`]; the free-space guard
+//! ([`LogGuard`], `logging.min_free_mb`, checked with `statvfs` every
+//! [`SPACE_CHECK_RECORDS`] records and at every chunk close) marks it
+//! [`LogState::LowSpace`] *before* the disk is full, writes the records of the next
+//! [`STOP_GRACE`] (the core's `/safety` trip record among them), a `log_stopped` metadata
+//! record, and the summary section, so the file stays complete and indexed. The shell reports
+//! either state to the core, which latches `log_failure` (see the safety module).
 
 use std::collections::BTreeMap;
 use std::fs::File;
 use std::io::{self, BufWriter, Seek, SeekFrom, Write};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
-use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::atomic::{AtomicU8, AtomicU64, Ordering};
 use std::sync::mpsc::{self, RecvTimeoutError, SyncSender, TrySendError};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
@@ -34,6 +44,105 @@ pub const PROFILE: &str = "";
 
 /// Library string of the MCAP header; [`super::reader`] recognises our files by it.
 pub const LIBRARY_PREFIX: &str = "excavator-nmpc-gateway";
+
+/// The free-space guard checks every this many records (and at every chunk close).
+pub const SPACE_CHECK_RECORDS: u32 = 256;
+
+/// After the guard fires, records are still written for this long (so the core's trip record
+/// reaches `/safety`), then the file is closed.
+pub const STOP_GRACE: Duration = Duration::from_millis(200);
+
+/// Health of the writer, shared with the producers.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[repr(u8)]
+pub enum LogState {
+    /// Writing.
+    Ok = 0,
+    /// A write failed (disk full, I/O error): nothing more is written; the file is readable
+    /// up to its last closed chunk.
+    WriteFailed = 1,
+    /// The free-space guard stopped logging before the disk filled; the file was closed
+    /// cleanly (summary section written).
+    LowSpace = 2,
+}
+
+impl LogState {
+    const fn from_u8(v: u8) -> Self {
+        match v {
+            0 => Self::Ok,
+            1 => Self::WriteFailed,
+            _ => Self::LowSpace,
+        }
+    }
+
+    /// The code in the `log_failure` trip record's `value` (1 write failed, 2 low space).
+    #[must_use]
+    pub fn code(self) -> f64 {
+        f64::from(self as u8)
+    }
+
+    /// snake_case name.
+    #[must_use]
+    pub const fn name(self) -> &'static str {
+        match self {
+            Self::Ok => "ok",
+            Self::WriteFailed => "write_failed",
+            Self::LowSpace => "low_space",
+        }
+    }
+}
+
+/// What the MCAP writer writes to: a file ([`LogWriter::create`]) or, in tests, any
+/// `Write + Seek` (e.g. a sink that fails with ENOSPC after N bytes). `flush` must mean
+/// "durable" for a file.
+pub trait LogTarget: Write + Seek + Send {}
+impl<T: Write + Seek + Send> LogTarget for T {}
+
+/// Free bytes on the target's filesystem, `None` if unknown.
+pub type FreeSpace = Box<dyn FnMut() -> Option<u64> + Send>;
+
+/// The free-space guard: logging stops cleanly when fewer than `min_free_bytes` are free.
+pub struct LogGuard {
+    /// 0: no guard.
+    pub min_free_bytes: u64,
+    /// The probe.
+    pub free_bytes: FreeSpace,
+}
+
+impl core::fmt::Debug for LogGuard {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        f.debug_struct("LogGuard")
+            .field("min_free_bytes", &self.min_free_bytes)
+            .finish_non_exhaustive()
+    }
+}
+
+impl LogGuard {
+    /// No guard.
+    #[must_use]
+    pub fn none() -> Self {
+        Self {
+            min_free_bytes: 0,
+            free_bytes: Box::new(|| None),
+        }
+    }
+
+    /// `statvfs` of `dir` (blocks available to unprivileged users × fragment size).
+    #[must_use]
+    pub fn statvfs(dir: &Path, min_free_bytes: u64) -> Self {
+        let c = std::ffi::CString::new(dir.as_os_str().as_encoded_bytes()).ok();
+        Self {
+            min_free_bytes,
+            free_bytes: Box::new(move || {
+                let c = c.as_ref()?;
+                // SAFETY: `c` is a NUL-terminated path; `st` is a valid out-parameter.
+                let mut st: libc::statvfs = unsafe { std::mem::zeroed() };
+                let rc = unsafe { libc::statvfs(c.as_ptr(), &raw mut st) };
+                (rc == 0).then(|| u64::from(st.f_bavail).saturating_mul(u64::from(st.f_frsize)))
+            }),
+        }
+    }
+}
 
 /// What to write where.
 #[derive(Debug, Clone)]
@@ -71,8 +180,12 @@ pub struct LogSummary {
     pub chunks: u64,
     /// File size, bytes.
     pub bytes: u64,
-    /// The first write error, if any.
+    /// The first write error, or why the free-space guard stopped logging, if either.
     pub error: Option<String>,
+    /// How the writer ended.
+    pub state: Option<LogState>,
+    /// Records not written because the guard had closed the file.
+    pub dropped_log_stopped: u64,
 }
 
 impl LogSummary {
@@ -96,6 +209,7 @@ enum Msg {
 pub struct LogSink {
     tx: SyncSender<Msg>,
     dropped: Arc<AtomicU64>,
+    state: Arc<AtomicU8>,
 }
 
 impl core::fmt::Debug for LogSink {
@@ -136,6 +250,12 @@ impl LogSink {
     pub fn dropped(&self) -> u64 {
         self.dropped.load(Ordering::Relaxed)
     }
+
+    /// The writer's health (an atomic load: fine on the real-time thread).
+    #[must_use]
+    pub fn state(&self) -> LogState {
+        LogState::from_u8(self.state.load(Ordering::Acquire))
+    }
 }
 
 /// The running writer.
@@ -157,6 +277,8 @@ impl core::fmt::Debug for LogWriter {
 struct DurableFile {
     inner: BufWriter<File>,
 }
+
+type Target = Box<dyn LogTarget>;
 
 impl Write for DurableFile {
     fn write(&mut self, buf: &[u8]) -> io::Result<usize> {
@@ -195,7 +317,7 @@ struct Channels {
     topics: BTreeMap<u16, String>,
 }
 
-fn register(w: &mut mcap::Writer<DurableFile>, buses: &[String]) -> mcap::McapResult<Channels> {
+fn register(w: &mut mcap::Writer<Target>, buses: &[String]) -> mcap::McapResult<Channels> {
     let mut sid = BTreeMap::new();
     for name in [
         schema::names::CAN_FRAME,
@@ -212,7 +334,7 @@ fn register(w: &mut mcap::Writer<DurableFile>, buses: &[String]) -> mcap::McapRe
         sid.insert(name, w.add_schema(name, "jsonschema", s.as_bytes())?);
     }
     let mut topics = BTreeMap::new();
-    let mut chan = |w: &mut mcap::Writer<DurableFile>, schema: &str, topic: String| {
+    let mut chan = |w: &mut mcap::Writer<Target>, schema: &str, topic: String| {
         let id = w.add_channel(sid[schema], &topic, "json", &BTreeMap::new())?;
         topics.insert(id, topic);
         Ok::<u16, mcap::McapError>(id)
@@ -251,7 +373,7 @@ fn register(w: &mut mcap::Writer<DurableFile>, buses: &[String]) -> mcap::McapRe
 
 /// The writer thread's state.
 struct Worker {
-    w: mcap::Writer<DurableFile>,
+    w: mcap::Writer<Target>,
     ch: Channels,
     buses: Vec<String>,
     offset_ns: u64,
@@ -259,6 +381,13 @@ struct Worker {
     buf: String,
     summary: LogSummary,
     failed: bool,
+    state: Arc<AtomicU8>,
+    guard: LogGuard,
+    since_check: u32,
+    /// The guard fired at this instant; the file closes [`STOP_GRACE`] later.
+    stopping: Option<(Instant, u64)>,
+    /// The guard closed the file.
+    closed: bool,
 }
 
 impl Worker {
@@ -324,13 +453,75 @@ impl Worker {
 
     fn fail(&mut self, what: &str, e: &dyn core::fmt::Display) {
         if !self.failed {
-            tracing::error!(path = %self.summary.path.display(), "MCAP {what} failed: {e}; logging stops, the control loop goes on");
+            tracing::error!(path = %self.summary.path.display(), "MCAP {what} failed: {e}; logging stops, the gateway latches log_failure");
             self.summary.error = Some(format!("{what}: {e}"));
             self.failed = true;
+            self.state
+                .store(LogState::WriteFailed as u8, Ordering::Release);
+        }
+    }
+
+    /// The free-space guard: below the minimum, start stopping.
+    fn check_space(&mut self) {
+        self.since_check = 0;
+        if self.guard.min_free_bytes == 0 || self.failed || self.closed || self.stopping.is_some() {
+            return;
+        }
+        if let Some(free) = (self.guard.free_bytes)()
+            && free < self.guard.min_free_bytes
+        {
+            tracing::error!(path = %self.summary.path.display(), free_bytes = free, min_free_bytes = self.guard.min_free_bytes, "free space below logging.min_free_mb: closing the MCAP log; the gateway latches log_failure");
+            self.summary.error = Some(format!(
+                "free space {free} bytes below logging.min_free_mb ({} bytes): log closed",
+                self.guard.min_free_bytes
+            ));
+            self.state
+                .store(LogState::LowSpace as u8, Ordering::Release);
+            self.stopping = Some((Instant::now(), free));
+        }
+    }
+
+    /// Closes the file cleanly once the grace period after the guard fired has passed (or at
+    /// once with `now`): a `log_stopped` metadata record, then the summary section.
+    fn close_if_due(&mut self, now: bool) {
+        let Some((since, free)) = self.stopping else {
+            return;
+        };
+        if self.closed || !(now || since.elapsed() >= STOP_GRACE) {
+            return;
+        }
+        self.closed = true;
+        if self.failed {
+            return;
+        }
+        let mut m = BTreeMap::new();
+        m.insert("reason".into(), "low_space".into());
+        m.insert("free_bytes".into(), free.to_string());
+        m.insert(
+            "min_free_bytes".into(),
+            self.guard.min_free_bytes.to_string(),
+        );
+        m.insert(
+            "end_unix_ns".into(),
+            crate::clock::unix_now_ns().to_string(),
+        );
+        if let Err(e) = self.w.write_metadata(&Metadata {
+            name: "log_stopped".into(),
+            metadata: m,
+        }) {
+            self.fail("metadata", &e);
+            return;
+        }
+        if let Err(e) = self.w.finish() {
+            self.fail("finish", &e);
         }
     }
 
     fn write(&mut self, r: &Record) {
+        if self.closed {
+            self.summary.dropped_log_stopped += 1;
+            return;
+        }
         if self.failed {
             self.summary.dropped_write_error += 1;
             return;
@@ -355,16 +546,21 @@ impl Worker {
             }
             Err(e) => self.fail("write", &e),
         }
+        self.since_check += 1;
+        if self.since_check >= SPACE_CHECK_RECORDS {
+            self.check_space();
+        }
     }
 
     fn close_chunk(&mut self) {
-        if self.failed {
+        if self.failed || self.closed {
             return;
         }
         match self.w.flush() {
             Ok(()) => self.summary.chunks += 1,
             Err(e) => self.fail("chunk flush", &e),
         }
+        self.check_space();
     }
 
     fn run(mut self, rx: mpsc::Receiver<Msg>, period: Duration) -> LogSummary {
@@ -373,6 +569,13 @@ impl Worker {
             let timeout = open_since.map_or(Duration::from_secs(3600), |t| {
                 period.saturating_sub(t.elapsed())
             });
+            let timeout = match self.stopping {
+                Some((since, _)) if !self.closed => {
+                    timeout.min(STOP_GRACE.saturating_sub(since.elapsed()))
+                }
+                _ => timeout,
+            };
+            self.close_if_due(false);
             match rx.recv_timeout(timeout) {
                 Ok(Msg::Record(r)) => {
                     self.write(&r);
@@ -395,7 +598,8 @@ impl Worker {
         while let Ok(Msg::Record(r)) = rx.try_recv() {
             self.write(&r);
         }
-        if !self.failed {
+        self.close_if_due(true);
+        if !self.failed && !self.closed {
             for (name, metadata) in finish_meta {
                 if let Err(e) = self.w.write_metadata(&Metadata { name, metadata }) {
                     self.fail("metadata", &e);
@@ -404,6 +608,7 @@ impl Worker {
             }
         }
         if !self.failed
+            && !self.closed
             && let Err(e) = self.w.finish()
         {
             self.fail("finish", &e);
@@ -417,6 +622,7 @@ impl Worker {
         }
         drop(file);
         self.summary.bytes = std::fs::metadata(&self.summary.path).map_or(0, |m| m.len());
+        self.summary.state = Some(LogState::from_u8(self.state.load(Ordering::Acquire)));
         self.summary
     }
 }
@@ -429,12 +635,54 @@ impl LogWriter {
     /// # Errors
     /// [`GatewayError::Io`] naming the file.
     pub fn create(opts: LogOptions) -> Result<Self, GatewayError> {
+        Self::create_guarded(opts, 0)
+    }
+
+    /// As [`LogWriter::create`], with the free-space guard on the log's directory: refused
+    /// at start with fewer than `min_free_bytes` free; during the run, logging stops cleanly
+    /// below it ([`LogState::LowSpace`]).
+    ///
+    /// # Errors
+    /// [`GatewayError::Io`] naming the file, or the free space below the minimum.
+    pub fn create_guarded(opts: LogOptions, min_free_bytes: u64) -> Result<Self, GatewayError> {
         let path = opts.path.clone();
         let io_err = |e: io::Error| crate::error::context(path.display(), e);
-        if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
-            std::fs::create_dir_all(dir).map_err(io_err)?;
+        let dir = path
+            .parent()
+            .filter(|d| !d.as_os_str().is_empty())
+            .unwrap_or_else(|| Path::new("."));
+        std::fs::create_dir_all(dir).map_err(io_err)?;
+        let mut guard = LogGuard::statvfs(dir, min_free_bytes);
+        if min_free_bytes > 0
+            && let Some(free) = (guard.free_bytes)()
+            && free < min_free_bytes
+        {
+            return Err(io_err(io::Error::other(format!(
+                "only {} MB free in {}, below logging.min_free_mb ({} MB): not starting a log",
+                free >> 20,
+                dir.display(),
+                min_free_bytes >> 20
+            ))));
         }
         let file = File::create(&path).map_err(io_err)?;
+        let target: Target = Box::new(DurableFile {
+            inner: BufWriter::with_capacity(256 << 10, file),
+        });
+        Self::create_on(opts, target, guard)
+    }
+
+    /// As [`LogWriter::create`], writing to `target` (the file named by `opts.path` is only
+    /// used in the summary and messages) with the free-space `guard`.
+    ///
+    /// # Errors
+    /// [`GatewayError::Io`] if the header cannot be written.
+    pub fn create_on(
+        opts: LogOptions,
+        target: Box<dyn LogTarget>,
+        guard: LogGuard,
+    ) -> Result<Self, GatewayError> {
+        let path = opts.path.clone();
+        let io_err = |e: io::Error| crate::error::context(path.display(), e);
         let compression = match opts.compression {
             Compression::Zstd => Some(mcap::Compression::Zstd),
             Compression::Lz4 => Some(mcap::Compression::Lz4),
@@ -448,9 +696,7 @@ impl LogWriter {
             // Compress in the writer thread itself: no worker threads competing with the
             // control loop for the two cores.
             .compression_threads(0)
-            .create(DurableFile {
-                inner: BufWriter::with_capacity(256 << 10, file),
-            })
+            .create(target)
             .map_err(|e| mcap_err(&path, e))?;
         let ch = register(&mut w, &opts.bus_names).map_err(|e| mcap_err(&path, e))?;
         for (name, metadata) in &opts.metadata {
@@ -462,6 +708,7 @@ impl LogWriter {
         }
         w.flush().map_err(|e| mcap_err(&path, e))?;
         let (tx, rx) = mpsc::sync_channel(opts.queue_records.max(1));
+        let state = Arc::new(AtomicU8::new(LogState::Ok as u8));
         let worker = Worker {
             w,
             ch,
@@ -474,6 +721,11 @@ impl LogWriter {
                 ..LogSummary::default()
             },
             failed: false,
+            state: state.clone(),
+            guard,
+            since_check: 0,
+            stopping: None,
+            closed: false,
         };
         let period = Duration::from_millis(u64::from(opts.chunk_period_ms.clamp(1, 1000)));
         let thread = std::thread::Builder::new()
@@ -484,6 +736,7 @@ impl LogWriter {
             sink: LogSink {
                 tx,
                 dropped: Arc::new(AtomicU64::new(0)),
+                state,
             },
             thread: Some(thread),
             path,

@@ -17,7 +17,12 @@
 //! | loop overrun | late ticks in a window | `safety.overrun_tolerance_ms`, `max_overruns`, `overrun_window_ticks` |
 //! | controller output finite and bounded, on time | [`crate::core::Gateway`] | `safety.controller_budget_ms`, `max_controller_failures` |
 //! | remote-link loss | heartbeat age | `safety.link_timeout_ms` |
-//! | forged / replayed datagrams | rejects in a window | `safety.link_rejects_to_trip`, `link_reject_window_ms` |
+//! | authenticated link anomalies (replayed, stale, future, superseded session, bad body: passed the tag) | count in a window | `safety.link_rejects_to_trip`, `link_reject_window_ms` |
+//! | unauthenticated link junk (bad tag, malformed, wrong version): counted and dropped, never tripped on by count | rate sustained (`LinkFlood`) | `safety.link_flood_rate_per_s`, `link_flood_sustain_s` |
+//! | link drop records bounded under a flood | one record per reason per second, with its count ([`crate::core::DROP_RECORD_INTERVAL_NS`]) | – |
+//! | sensor liveness independent of the wall clock | monotonic time; a kernel stamp only within ¼ of the shortest sensor timeout before the handling time ([`crate::clock::Clock::mono_from_unix`]) | – |
+//! | link age judged on the live wall clock | [`crate::clock::Clock::unix_now_ns`] | `link.max_age_ms`, `max_future_ms` |
+//! | MCAP log stopped (write error, disk full, free-space guard): `LogFailure`, trips to the safe state and re-trips after a reset while logging is down (no motion without a record); non-zero exit of `gateway run` | writer state each tick | `logging.min_free_mb` |
 //! | bus-off | transport event | – |
 //! | output saturation and rate limit | [`OutputFilter`] | `safety.u_max`, `u_rate_max_per_s` |
 //!
@@ -168,6 +173,7 @@ pub struct Supervisor {
     reject_window_ns: u64,
     rejects: [u64; 64],
     reject_next: usize,
+    flood: FloodMeter,
     bus_off: bool,
     overruns_total: u64,
     started_ns: Option<u64>,
@@ -221,6 +227,7 @@ impl Supervisor {
             reject_window_ns: u64::from(s.link_reject_window_ms) * MS,
             rejects: [0; 64],
             reject_next: 0,
+            flood: FloodMeter::new(s.link_flood_rate_per_s, s.link_flood_sustain_s),
             bus_off: false,
             overruns_total: 0,
             started_ns: None,
@@ -489,8 +496,16 @@ impl Supervisor {
         })
     }
 
-    /// A rejected datagram at `now_ns`.
-    pub fn link_reject(&mut self, now_ns: u64) -> Option<Trip> {
+    /// A rejected datagram at `now_ns`. `authenticated`: it passed the tag under our key
+    /// (replayed, stale, from the future, from a superseded session, malformed inside): an
+    /// anomaly only a key holder or a replayer of our own traffic can cause, counted against
+    /// `link_rejects_to_trip` in `link_reject_window_ms` (`LinkRejects`). Anything else is
+    /// a stranger's junk, which anyone on the network can send: it never trips by count,
+    /// only by a sustained rate (`LinkFlood`).
+    pub fn link_reject(&mut self, now_ns: u64, authenticated: bool) -> Option<Trip> {
+        if !authenticated {
+            return self.flood.junk(now_ns);
+        }
         if self.rejects_to_trip == 0 {
             return None;
         }
@@ -517,6 +532,61 @@ impl Supervisor {
         self.response = [None; 3];
         self.valve_mismatch_since = [None; 3];
         self.rejects = [0; 64];
+        self.flood.reset();
+    }
+}
+
+/// Unauthenticated datagrams per whole second (on the monotonic clock); a trip when more than
+/// `rate` arrive in each of `sustain` consecutive seconds. Fixed-size state, no allocation.
+#[derive(Debug, Clone, Copy)]
+struct FloodMeter {
+    rate: u32,
+    sustain: u32,
+    /// The current second (`now / 1 s`) and its count.
+    second: u64,
+    count: u32,
+    /// Consecutive whole seconds above the rate that ended just before `second`.
+    streak: u32,
+}
+
+impl FloodMeter {
+    const fn new(rate: u32, sustain: u32) -> Self {
+        Self {
+            rate,
+            sustain: if sustain == 0 { 1 } else { sustain },
+            second: 0,
+            count: 0,
+            streak: 0,
+        }
+    }
+
+    fn junk(&mut self, now_ns: u64) -> Option<Trip> {
+        if self.rate == 0 {
+            return None;
+        }
+        let s = now_ns / 1_000_000_000;
+        if s != self.second {
+            self.streak = if self.count > self.rate && s == self.second + 1 {
+                self.streak.saturating_add(1)
+            } else {
+                0
+            };
+            self.second = s;
+            self.count = 0;
+        }
+        self.count = self.count.saturating_add(1);
+        (self.count > self.rate && self.streak + 1 >= self.sustain).then(|| {
+            Trip::new(
+                Fault::LinkFlood,
+                f64::from(self.count),
+                f64::from(self.rate),
+            )
+        })
+    }
+
+    const fn reset(&mut self) {
+        self.count = 0;
+        self.streak = 0;
     }
 }
 
