@@ -48,6 +48,12 @@ pub const LIBRARY_PREFIX: &str = "excavator-nmpc-gateway";
 /// The free-space guard checks every this many records (and at every chunk close).
 pub const SPACE_CHECK_RECORDS: u32 = 256;
 
+/// What the writer may still put on the disk after a free-space check: the open chunk (closed
+/// when it passes [`CHUNK_SIZE_BYTES`]), the file's write buffer and the summary section. The
+/// guard stops when less than `min_free_bytes` plus this is free, so the minimum is really
+/// left free.
+pub const GUARD_MARGIN_BYTES: u64 = CHUNK_SIZE_BYTES + (1 << 20);
+
 /// After the guard fires, records are still written for this long (so the core's trip record
 /// reaches `/safety`), then the file is closed.
 pub const STOP_GRACE: Duration = Duration::from_millis(200);
@@ -468,7 +474,7 @@ impl Worker {
             return;
         }
         if let Some(free) = (self.guard.free_bytes)()
-            && free < self.guard.min_free_bytes
+            && free < self.guard.min_free_bytes.saturating_add(GUARD_MARGIN_BYTES)
         {
             tracing::error!(path = %self.summary.path.display(), free_bytes = free, min_free_bytes = self.guard.min_free_bytes, "free space below logging.min_free_mb: closing the MCAP log; the gateway latches log_failure");
             self.summary.error = Some(format!(
