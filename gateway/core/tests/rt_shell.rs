@@ -269,3 +269,109 @@ fn shell_ticks_at_50_hz_serves_the_link_and_leaves_the_safe_state() {
         stats.rx_to_handled.percentile_us(0.99)
     );
 }
+
+/// A "disk" that takes `cap` bytes, then fails every write with ENOSPC.
+struct FullAfter {
+    cap: u64,
+    pos: u64,
+    len: u64,
+}
+
+impl std::io::Write for FullAfter {
+    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+        if self.pos + buf.len() as u64 > self.cap {
+            return Err(std::io::Error::from_raw_os_error(libc::ENOSPC));
+        }
+        self.pos += buf.len() as u64;
+        self.len = self.len.max(self.pos);
+        Ok(buf.len())
+    }
+    fn flush(&mut self) -> std::io::Result<()> {
+        Ok(())
+    }
+}
+
+impl std::io::Seek for FullAfter {
+    fn seek(&mut self, pos: std::io::SeekFrom) -> std::io::Result<u64> {
+        self.pos = match pos {
+            std::io::SeekFrom::Start(p) => p,
+            std::io::SeekFrom::End(o) => self.len.saturating_add_signed(o),
+            std::io::SeekFrom::Current(o) => self.pos.saturating_add_signed(o),
+        };
+        Ok(self.pos)
+    }
+}
+
+/// Issue 13 finding 6 (c): the disk fills during a run; the shell reports the writer's state
+/// and the core latches `log_failure` (visible in the faults, telemetry and the exit status).
+#[test]
+fn a_log_that_fails_during_the_run_latches_log_failure() {
+    use gateway_core::logging::{LogGuard, LogOptions, LogState, LogWriter};
+    let cfg = config();
+    let mut gw = Gateway::new(
+        &cfg,
+        ControlLaw::Custom(Box::new(Hold {
+            rpm: cfg.machine.gears_rpm[0],
+        })),
+        Clock::monotonic(),
+        GatewayOptions::default(),
+    )
+    .unwrap();
+    let writer = LogWriter::create_on(
+        LogOptions {
+            path: "/full-disk/gateway.mcap".into(),
+            compression: gateway_core::config::Compression::None,
+            chunk_period_ms: 100,
+            queue_records: 1 << 16,
+            bus_names: vec!["sim0".into()],
+            unix_offset_ns: 0,
+            metadata: Vec::new(),
+        },
+        Box::new(FullAfter {
+            cap: 64 << 10,
+            pos: 0,
+            len: 0,
+        }),
+        LogGuard::none(),
+    )
+    .unwrap();
+    let (port, peer) = channel::pair(1024);
+    let stop = Arc::new(AtomicBool::new(false));
+    let plant = spawn_plant(&cfg, peer, stop.clone());
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .unwrap();
+    rt.block_on(async {
+        let mut io = RtIo {
+            transport: Transport::from_port(CanPort::Channel(port), "sim0"),
+            link: None,
+            log: Some(writer.sink()),
+        };
+        let mut out = Outputs::new(4096);
+        let mut stats = RtStats::default();
+        let shutdown = tokio::time::sleep(Duration::from_millis(2000));
+        let exit = rt::run(
+            &mut gw,
+            cfg.period_ns(),
+            &mut io,
+            &mut out,
+            &mut stats,
+            shutdown,
+        )
+        .await;
+        assert_eq!(exit.unwrap(), rt::Exit::Shutdown);
+    });
+    stop.store(true, Ordering::Relaxed);
+    let _ = plant.join();
+    let summary = writer.finish(Vec::new()).unwrap();
+    assert_eq!(summary.state, Some(LogState::WriteFailed), "{summary:?}");
+    assert!(
+        gw.faults()
+            .contains(gateway_core::safety::Fault::LogFailure),
+        "{:?}",
+        gw.faults()
+    );
+    assert_eq!(gw.mode(), gateway_core::record::Mode::Faulted);
+    assert_eq!(gw.log_state(), Some(LogState::WriteFailed));
+}
