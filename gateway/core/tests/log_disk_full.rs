@@ -228,3 +228,23 @@ fn a_stopped_log_latches_log_failure_and_a_reset_does_not_bring_motion_back() {
     assert!(sim.gateway().faults().contains(Fault::LogFailure));
     assert!(sim.gateway().u_sent().iter().all(|u| *u == 0.0));
 }
+
+#[test]
+fn the_guard_reads_statvfs_and_a_run_does_not_start_a_log_below_the_minimum() {
+    let dir = std::env::temp_dir();
+    let mut g = LogGuard::statvfs(&dir, 1);
+    let free = (g.free_bytes)().expect("statvfs of the temp dir");
+    assert!(free > 0);
+    let mut o = opts("refused");
+    o.path = dir.join(format!("gw-guard-{}.mcap", std::process::id()));
+    let e = LogWriter::create_guarded(o.clone(), free.saturating_mul(4) + (1 << 40))
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("logging.min_free_mb"), "{e}");
+    assert!(!o.path.exists(), "no file created");
+    // With room, it starts.
+    let w = LogWriter::create_guarded(o.clone(), 1 << 20).unwrap();
+    assert_eq!(w.sink().state(), LogState::Ok);
+    w.finish(Vec::new()).unwrap();
+    std::fs::remove_file(&o.path).unwrap();
+}

@@ -140,6 +140,21 @@ fn errors_name_the_field_path_and_the_value() {
             "max_overruns = 60",
             "safety.max_overruns = 60",
         ),
+        (
+            "link_flood_sustain_s = 2",
+            "link_flood_sustain_s = 0",
+            "safety.link_flood_sustain_s = 0",
+        ),
+        (
+            "link_flood_rate_per_s = 1000",
+            "link_flood_rate_per_s = 20000000",
+            "safety.link_flood_rate_per_s = 20000000",
+        ),
+        (
+            "min_free_mb = 512",
+            "min_free_mb = 2000000",
+            "logging.min_free_mb = 2000000",
+        ),
     ];
     for (from, to, want) in cases {
         let t = machine_text();

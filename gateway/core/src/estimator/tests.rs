@@ -254,10 +254,30 @@ fn kernel_timestamps_and_latency_are_used_when_configured() {
     s.compensate_latency = true;
     let mut e = Estimator::new(&s, &c.machine, &c.safety, &c.bus);
     let r = slope_frame(&map, Inclinometer::Boom, 0.1);
-    e.on_slope(Inclinometer::Boom, 5 * S, Some(4 * S), &r)
+    e.on_slope(Inclinometer::Boom, 5 * S, Some(5 * S - 3_000_000), &r)
         .unwrap();
-    // Kernel time 4 s minus the 10 ms latency the frame reports.
-    assert_eq!(e.last_sample_ns()[1], Some(4 * S - 10_000_000));
+    // Kernel time (3 ms before handling) minus the 10 ms latency the frame reports.
+    assert_eq!(e.last_sample_ns()[1], Some(5 * S - 13_000_000));
+    // A kernel stamp that cannot be right on the monotonic handling time (from the future,
+    // or older than a quarter of the shortest sensor timeout: converted across a wall-clock
+    // step) is not believed: the sample counts from its handling time (issue 13 finding 5).
+    s.compensate_latency = false;
+    let lag = u64::from(
+        s.boom_timeout_ms
+            .min(s.arm_timeout_ms)
+            .min(s.swing_timeout_ms),
+    ) * 1_000_000
+        / 4;
+    for (now, k, want) in [
+        (6 * S, 6 * S + 300_000_000, 6 * S),
+        (7 * S, 6 * S, 7 * S),
+        (8 * S, 8 * S - lag - 1, 8 * S),
+        (9 * S, 9 * S - lag, 9 * S - lag),
+    ] {
+        let mut e = Estimator::new(&s, &c.machine, &c.safety, &c.bus);
+        e.on_slope(Inclinometer::Boom, now, Some(k), &r).unwrap();
+        assert_eq!(e.last_sample_ns()[1], Some(want), "now {now} kernel {k}");
+    }
     s.use_kernel_timestamps = false;
     s.compensate_latency = false;
     let mut e = Estimator::new(&s, &c.machine, &c.safety, &c.bus);

@@ -14,8 +14,9 @@
 //! error (ENOSPC, EIO) marks it [`LogState::WriteFailed`]; the free-space guard
 //! ([`LogGuard`], `logging.min_free_mb`, checked with `statvfs` every
 //! [`SPACE_CHECK_RECORDS`] records and at every chunk close) marks it
-//! [`LogState::LowSpace`] *before* the disk is full, writes the records of the next
-//! [`STOP_GRACE`] (the core's `/safety` trip record among them), a `log_stopped` metadata
+//! [`LogState::LowSpace`] *before* the disk is full (with [`GUARD_MARGIN_BYTES`] for what is
+//! still buffered), writes only the `/safety` records of the next [`STOP_GRACE`] (the core's
+//! trip record), a `log_stopped` metadata
 //! record, and the summary section, so the file stays complete and indexed. The shell reports
 //! either state to the core, which latches `log_failure` (see the safety module).
 
@@ -54,8 +55,8 @@ pub const SPACE_CHECK_RECORDS: u32 = 256;
 /// left free.
 pub const GUARD_MARGIN_BYTES: u64 = CHUNK_SIZE_BYTES + (1 << 20);
 
-/// After the guard fires, records are still written for this long (so the core's trip record
-/// reaches `/safety`), then the file is closed.
+/// After the guard fires, `/safety` records (only) are still written for this long (so the
+/// core's trip record reaches the file), then the file is closed.
 pub const STOP_GRACE: Duration = Duration::from_millis(200);
 
 /// Health of the writer, shared with the producers.
@@ -141,10 +142,16 @@ impl LogGuard {
             min_free_bytes,
             free_bytes: Box::new(move || {
                 let c = c.as_ref()?;
-                // SAFETY: `c` is a NUL-terminated path; `st` is a valid out-parameter.
+                // SAFETY: `statvfs` is plain old data; all-zero is a valid value.
                 let mut st: libc::statvfs = unsafe { std::mem::zeroed() };
+                // SAFETY: `c` is a NUL-terminated path; `st` is a valid out-parameter.
                 let rc = unsafe { libc::statvfs(c.as_ptr(), &raw mut st) };
-                (rc == 0).then(|| u64::from(st.f_bavail).saturating_mul(u64::from(st.f_frsize)))
+                #[allow(
+                    clippy::useless_conversion,
+                    reason = "fsblkcnt_t and c_ulong are 32-bit on some targets"
+                )]
+                let free = u64::from(st.f_bavail).saturating_mul(u64::from(st.f_frsize));
+                (rc == 0).then_some(free)
             }),
         }
     }
@@ -530,6 +537,12 @@ impl Worker {
         }
         if self.failed {
             self.summary.dropped_write_error += 1;
+            return;
+        }
+        // While stopping, only `/safety` (the trip record): the queue may hold far more than
+        // the margin left on the disk.
+        if self.stopping.is_some() && !matches!(r, Record::Safety(_)) {
+            self.summary.dropped_log_stopped += 1;
             return;
         }
         let Some((channel_id, log_time, publish_time)) = self.encode(r) else {
