@@ -708,12 +708,15 @@ fn a_goal_delivered_after_a_newer_command_is_dropped_as_out_of_order() {
 fn forged_and_replayed_datagrams_are_dropped_counted_and_trip() {
     let cfg = link_cfg();
     let (mut sim, mut log, mut st) = link_case(Fault::LinkRejects, 0);
-    // A replay of an accepted datagram and a forged one (one bit flipped in the body).
+    // Three replays of an accepted datagram (authenticated anomalies) and a forged one (one
+    // bit flipped in the body), garbage: junk, counted and dropped, never tripped on by count.
     let t = sim.now_ns();
     let good = st.seal(&LinkMessage::Heartbeat { counter: 99 }, t);
     let (g, out) = sim.gateway_and_outputs();
     g.handle_link(t, &mut good.clone(), out);
-    g.handle_link(t, &mut good.clone(), out);
+    for _ in 0..3 {
+        g.handle_link(t, &mut good.clone(), out);
+    }
     let mut forged = st.seal(&LinkMessage::Mode(ModeRequest::Stop), t);
     forged[30] ^= 1;
     g.handle_link(t, &mut forged, out);
@@ -722,7 +725,7 @@ fn forged_and_replayed_datagrams_are_dropped_counted_and_trip() {
     let c = *g.counters();
     assert_eq!(
         c.link_dropped[gateway_core::record::LinkDrop::Replayed as usize],
-        1
+        3
     );
     assert_eq!(
         c.link_dropped[gateway_core::record::LinkDrop::Tag as usize],
@@ -733,7 +736,7 @@ fn forged_and_replayed_datagrams_are_dropped_counted_and_trip() {
         1
     );
     sim.run_for(0.1, &mut log.sink());
-    // Three rejects within a second: LinkRejects.
+    // Three authenticated replays within a second: LinkRejects.
     let (t_trip, f) = first_trip(&log).unwrap();
     assert_eq!(f, Fault::LinkRejects);
     assert_safe_from(&log, &map(&cfg), t_trip, PERIOD, 3);
