@@ -576,6 +576,60 @@ pub fn log_info(path: &Path) -> Result<String, GatewayError> {
 mod tests {
     use super::*;
 
+    /// Issue 13, finding 6: a run whose MCAP log stopped (write error, disk full, the
+    /// free-space guard) or that latched `log_failure` is a failed run: `gateway run` exits
+    /// non-zero on `RunReport::failure`.
+    #[test]
+    fn a_run_whose_log_stopped_is_a_failure() {
+        use gateway_core::logging::LogState;
+        use gateway_core::safety::{Fault, FaultSet};
+        let mut r = RunReport {
+            counters: Counters::default(),
+            stats: RtStats::default(),
+            transport: TransportCounters::default(),
+            link: None,
+            log: Some(LogSummary::default()),
+            exit: rt::Exit::Shutdown,
+            faults: FaultSet::EMPTY,
+        };
+        assert_eq!(r.failure(), None);
+        if let Some(l) = r.log.as_mut() {
+            l.state = Some(LogState::LowSpace);
+            l.error = Some("free space 1 bytes below logging.min_free_mb".into());
+        }
+        assert!(r.failure().unwrap().contains("min_free_mb"));
+        r.log = Some(LogSummary {
+            state: Some(LogState::WriteFailed),
+            error: Some("write: No space left on device".into()),
+            ..LogSummary::default()
+        });
+        assert!(r.failure().unwrap().contains("No space left"));
+        r.log = None;
+        r.faults.insert(Fault::LogFailure);
+        assert!(r.failure().unwrap().contains("log_failure"));
+    }
+
+    /// `[logging] min_free_mb`: no log is started (and so no run) with less free space.
+    #[test]
+    fn gateway_run_refuses_to_start_below_min_free_mb() {
+        let configs = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs");
+        let mut cfg = GatewayConfig::load(&configs.join("demo.toml")).unwrap();
+        let dir = std::env::temp_dir().join(format!("gw-minfree-{}", std::process::id()));
+        cfg.logging.enabled = true;
+        cfg.logging.dir = dir.display().to_string();
+        cfg.logging.min_free_mb = 1_000_000;
+        let law = ControlLaw::Pid(ControlLaw::pid(&cfg).unwrap());
+        let opts = RunOptions {
+            rt_priority: None,
+            lock_memory: false,
+            duration: Some(Duration::from_millis(100)),
+            start_task: false,
+        };
+        let e = run(&cfg, law, &opts).err().expect("refused").to_string();
+        assert!(e.contains("logging.min_free_mb"), "{e}");
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
     /// Issue 13, finding 8: a missing or group/world-readable key file fails the check.
     #[test]
     fn check_config_fails_on_a_missing_or_readable_key_file() {
