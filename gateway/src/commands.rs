@@ -322,10 +322,11 @@ pub fn check_config(path: &Path) -> Result<String, GatewayError> {
         "  logging         {}\n",
         if cfg.logging.enabled {
             format!(
-                "{} ({:?}, chunk every {} ms)",
+                "{} ({:?}, chunk every {} ms, stops below {} MB free)",
                 cfg.resolve_path(&cfg.logging.dir).display(),
                 cfg.logging.compression,
-                cfg.logging.chunk_period_ms
+                cfg.logging.chunk_period_ms,
+                cfg.logging.min_free_mb
             )
         } else {
             "disabled".into()
