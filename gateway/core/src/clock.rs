@@ -1,7 +1,15 @@
 //! [`Clock`]: the one time source of the gateway. The core is driven by the timestamps the
 //! shell passes in; it reads the clock only to measure how long the controller step took
-//! (the budget check) and to turn monotonic time into the UNIX time the supervisory link
-//! stamps its datagrams with.
+//! (the budget check), to read the wall clock the supervisory link's stamps are judged
+//! against, and to convert wall-clock receive stamps to monotonic time.
+//!
+//! Two time scales, never mixed up (issue 13 finding 5):
+//! - monotonic (`CLOCK_MONOTONIC`, [`Clock::now_ns`]): every liveness, timeout, rate and
+//!   period of the core; no wall-clock step (NTP, `date -s`) moves it;
+//! - the wall clock (`CLOCK_REALTIME`, UNIX ns), read *live* ([`Clock::unix_now_ns`]) for the
+//!   link's age check and telemetry stamps, and converted with a live offset
+//!   ([`Clock::mono_from_unix`]) for SocketCAN's receive stamps. [`Clock::unix_ns`], the
+//!   mapping read at start-up, only labels log records with UNIX times.
 //!
 //! - [`Clock::monotonic`]: real time (`std::time::Instant`), for the real-time shell.
 //! - [`Clock::simulated`]: a shared counter the lockstep shell advances; a controller step
@@ -87,8 +95,8 @@ pub struct Clock {
 }
 
 impl Clock {
-    /// Real monotonic time; 0 is now. The UNIX offset is read once from the system clock, so
-    /// a later wall-clock step does not move the core's time base.
+    /// Real monotonic time; 0 is now. The UNIX offset read once here only labels log times
+    /// ([`Clock::unix_ns`]); a later wall-clock step does not move the core's time base.
     #[must_use]
     pub fn monotonic() -> Self {
         let origin = Instant::now();
@@ -258,6 +266,16 @@ mod tests {
         assert_eq!(c.unix_now_ns(), SIM_EPOCH_UNIX_NS + 5_020 - 1_000_000_000);
         assert_eq!(c.mono_from_unix(c.unix_now_ns() - 20), 5_000);
         assert_eq!(c.mono_from_unix(0), 0);
+    }
+
+    #[test]
+    fn the_live_wall_clock_and_the_conversion_of_wall_stamps() {
+        let c = Clock::monotonic();
+        let wall = c.unix_now_ns();
+        assert!(wall.abs_diff(unix_now_ns()) < 100_000_000);
+        // A stamp taken just now converts to about now on the monotonic scale.
+        let m = c.mono_from_unix(unix_now_ns());
+        assert!(m.abs_diff(c.now_ns()) < 100_000_000, "{m}");
     }
 
     #[test]

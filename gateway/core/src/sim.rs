@@ -290,7 +290,8 @@ impl Simulation {
     /// Receive timestamps like SocketCAN's: on the simulated *wall* clock (which a test can
     /// step with [`SimTime::step_wall_ns`]), converted to the gateway's monotonic scale by
     /// [`Clock::mono_from_unix`], the conversion the real-time shell uses. Off by default
-    /// (frames then carry their monotonic send time).
+    /// (frames then carry their monotonic send time). Meant for a gateway on the simulation's
+    /// own clock ([`Simulation::new`], [`Simulation::with_time`]).
     pub fn set_realtime_kernel_stamps(&mut self, on: bool) {
         self.realtime_stamps = on;
     }
