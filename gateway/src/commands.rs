@@ -626,7 +626,10 @@ mod tests {
             duration: Some(Duration::from_millis(100)),
             start_task: false,
         };
-        let e = run(&cfg, law, &opts).err().expect("refused").to_string();
+        let Err(e) = run(&cfg, law, &opts) else {
+            panic!("a run started with less free space than logging.min_free_mb");
+        };
+        let e = e.to_string();
         assert!(e.contains("logging.min_free_mb"), "{e}");
         let _ = std::fs::remove_dir_all(&dir);
     }
