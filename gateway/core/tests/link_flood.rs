@@ -157,6 +157,32 @@ fn a_flood_of_200k_forged_datagrams_trips_link_flood_and_writes_a_bounded_log() 
         }
     }
     eprintln!("200k forged datagrams: {records} drop records, {bytes} bytes of JSON");
+    // Through the real MCAP writer (zstd), the flood's /udp/link channel stays small.
+    let path = std::env::temp_dir().join(format!("gw-flood-{}.mcap", std::process::id()));
+    let w = gateway_core::logging::LogWriter::create(gateway_core::logging::LogOptions {
+        path: path.clone(),
+        compression: gateway_core::config::Compression::Zstd,
+        chunk_period_ms: 1000,
+        queue_records: 1 << 16,
+        bus_names: vec!["can0".into()],
+        unix_offset_ns: gateway_core::clock::SIM_EPOCH_UNIX_NS,
+        metadata: Vec::new(),
+    })
+    .unwrap();
+    let sink = w.sink();
+    for r in &log.0 {
+        if matches!(r, Record::Link(_)) {
+            sink.log_blocking(r);
+        }
+    }
+    let summary = w.finish(Vec::new()).unwrap();
+    let _ = std::fs::remove_file(&path);
+    eprintln!(
+        "/udp/link through the MCAP writer: {} messages, {} bytes",
+        summary.total_messages(),
+        summary.bytes
+    );
+    assert!(summary.bytes < 64 << 10, "{} bytes", summary.bytes);
     assert_eq!(counted, 200_000, "the counts add up to every drop");
     // One per second (4 s of flood), plus the first at once: ≤ 6.
     assert!(records <= 6, "{records} drop records");
