@@ -41,6 +41,12 @@ pub enum Mode {
 }
 
 impl Mode {
+    /// The modes that drive the valves: run, collect and reset-to-start.
+    #[must_use]
+    pub const fn is_moving(self) -> bool {
+        matches!(self, Self::Run | Self::Collect | Self::ResetToStart)
+    }
+
     /// Lower-case name, as logged.
     #[must_use]
     pub const fn name(self) -> &'static str {

@@ -32,7 +32,7 @@ fn the_core_allocates_nothing_per_tick_in_any_mode() {
     // (In sequence order: the receiver's replay window only looks 64 back.)
     let mut goal = st.seal(&LinkMessage::Goal(far_goal()), 1_000_000_000);
     let mut run = st.seal(&LinkMessage::Mode(ModeRequest::Run), 1_000_000_000);
-    let mut beats: Vec<Vec<u8>> = (0..2000u64)
+    let mut beats: Vec<Vec<u8>> = (0..2200u64)
         .map(|i| {
             st.seal(
                 &LinkMessage::Heartbeat { counter: i as u32 },
@@ -106,25 +106,31 @@ fn the_core_allocates_nothing_per_tick_in_any_mode() {
     );
     assert_eq!(n, 0, "collect mode: {n} allocations");
 
-    // A fault, then faulted ticks, then reset-to-start.
+    // A fault, then faulted ticks, then reset-to-start (supervised by the station's
+    // heartbeat, as every motion with the link enabled).
     let n = counted(|| {
         let t = sim.now_ns();
         let (g, out) = sim.gateway_and_outputs();
         g.handle_bus_event(t, 0, BusEvent::BusOff, out);
         g.handle_bus_event(t, 0, BusEvent::Restarted, out);
-        for _ in 0..50 {
-            sim.step(&mut sink);
-        }
-        let t = sim.now_ns();
-        sim.gateway_mut().request_mode(t, ModeRequest::Reset);
-        for _ in 0..200 {
+        for (i, b) in beats.iter_mut().enumerate().skip(1900).take(250) {
+            if i % 5 == 0 {
+                let t = sim.now_ns();
+                let (g, out) = sim.gateway_and_outputs();
+                g.handle_link(t, b, out);
+            }
+            if i == 1950 {
+                let t = sim.now_ns();
+                sim.gateway_mut().request_mode(t, ModeRequest::Reset);
+            }
             sim.step(&mut sink);
         }
     });
-    assert!(matches!(
-        sim.gateway().mode(),
-        Mode::ResetToStart | Mode::Idle
-    ));
+    assert!(
+        matches!(sim.gateway().mode(), Mode::ResetToStart | Mode::Idle),
+        "{:?}",
+        sim.gateway().mode()
+    );
     assert_eq!(n, 0, "faulted and reset-to-start: {n} allocations");
 }
 

@@ -35,7 +35,7 @@ use drivers::busmap::BusMessage;
 use drivers::engine::RollingCounter;
 use drivers::link::{
     Direction, Goal, LinkKey, LinkMessage, LinkReceiver, LinkSender, ModeRequest, ReceiverLimits,
-    Telemetry,
+    SessionId, Telemetry,
 };
 use drivers::payload::PayloadCommand;
 use drivers::{BusMap, CanFrame, DecodeError, Joint, LinkError};
@@ -151,10 +151,10 @@ struct Payload {
     kg: f64,
 }
 
-/// Who asked for the current moving mode.
+/// Who asked for a mode: a station on the link (its session) or the local operator.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 enum Origin {
-    Link,
+    Link(SessionId),
     Local,
 }
 
@@ -186,7 +186,9 @@ pub struct Gateway {
     collector: Collector,
 
     mode: Mode,
-    origin: Origin,
+    /// When the current mode was entered: a moving mode's first command may take up to
+    /// `command_max_age_ms` from here.
+    mode_since_ns: u64,
     /// A mode request, where it came from, and when.
     pending_mode: Option<(ModeRequest, Origin, u64)>,
     pending_goal: Option<Goal>,
@@ -198,7 +200,9 @@ pub struct Gateway {
     u_sent: [f64; 3],
     engine_req: Option<f64>,
     u_prev: [f64; 4],
-    last_cmd: Option<(u64, [f64; 3], f64)>,
+    /// The last fresh command of the current mode: time, valves, engine, source. Cleared on
+    /// every mode change, so a held command never crosses modes.
+    last_cmd: Option<(u64, [f64; 3], f64, CommandSource)>,
     /// This tick's command is the held previous one.
     held: bool,
     /// The run law stepped this tick (else it is given the tick to observe).
@@ -213,7 +217,13 @@ pub struct Gateway {
 
     link_rx: Option<LinkReceiver>,
     link_tx: Option<LinkSender>,
-    last_link_rx_ns: Option<u64>,
+    /// The station supervising the current motion (while the link is enabled, every motion
+    /// has one) and when it was last heard.
+    commander: Option<(SessionId, u64)>,
+    /// The newest heartbeat of the most recently heard sessions (as many as the receiver
+    /// keeps replay windows for) and when it arrived.
+    heartbeats: [Option<(SessionId, u64)>; drivers::link::SESSIONS],
+    link_timeout_ns: u64,
     next_telemetry_ns: u64,
     link_timed_out: bool,
 
@@ -313,7 +323,7 @@ impl Gateway {
             r_yd: vec![0.0; 3 * horizon],
             collector: Collector::new(cfg, opts.collect_pid),
             mode: Mode::Idle,
-            origin: Origin::Local,
+            mode_since_ns: 0,
             pending_mode: None,
             pending_goal: None,
             runner: None,
@@ -343,7 +353,9 @@ impl Gateway {
             },
             link_rx,
             link_tx,
-            last_link_rx_ns: None,
+            commander: None,
+            heartbeats: [None; drivers::link::SESSIONS],
+            link_timeout_ns: u64::from(cfg.safety.link_timeout_ms) * MS,
             next_telemetry_ns: 0,
             link_timed_out: false,
             learn_pending: false,
@@ -472,8 +484,17 @@ impl Gateway {
             return;
         }
         self.mode = to;
+        self.mode_since_ns = now_ns;
         if to != Mode::ResetToStart {
             self.reset = None;
+        }
+        // Nothing of one mode survives into the next: a goal sent before a stop, an idle or a
+        // reset does not run on the next `run`, and a held command is never resent in another
+        // mode (issue 13 finding 10). A run request takes its goal before the change.
+        self.pending_goal = None;
+        self.last_cmd = None;
+        if !to.is_moving() {
+            self.commander = None;
         }
         self.record_safety(out, now_ns, SafetyEvent::ModeChanged { from, to });
     }
@@ -598,8 +619,17 @@ impl Gateway {
         match rx.open(datagram, unix_ns) {
             Ok(r) => {
                 self.counters.link_accepted += 1;
-                self.last_link_rx_ns = Some(now_ns);
-                self.link_timed_out = false;
+                // Only the supervising station's datagrams keep a motion alive; a heartbeat
+                // from any other session does not (issue 13 finding 3).
+                if let Some((s, t)) = self.commander.as_mut()
+                    && *s == r.session
+                {
+                    *t = now_ns;
+                    self.link_timed_out = false;
+                }
+                if matches!(r.msg, LinkMessage::Heartbeat { .. }) {
+                    self.heard_heartbeat(r.session, now_ns);
+                }
                 out.push_record(Record::Link(LinkRecord {
                     t_ns: now_ns,
                     event: LinkEvent::Accepted {
@@ -611,7 +641,9 @@ impl Gateway {
                 }));
                 match r.msg {
                     LinkMessage::Goal(g) => self.goal(now_ns, g),
-                    LinkMessage::Mode(m) => self.pending_mode = Some((m, Origin::Link, now_ns)),
+                    LinkMessage::Mode(m) => {
+                        self.pending_mode = Some((m, Origin::Link(r.session), now_ns));
+                    }
                     LinkMessage::Heartbeat { .. } | LinkMessage::Telemetry(_) => {}
                 }
             }
@@ -627,6 +659,25 @@ impl Gateway {
                 }
             }
         }
+    }
+
+    fn heard_heartbeat(&mut self, session: SessionId, now_ns: u64) {
+        let slot = self
+            .heartbeats
+            .iter()
+            .position(|h| h.is_some_and(|(s, _)| s == session))
+            .or_else(|| self.heartbeats.iter().position(Option::is_none))
+            .unwrap_or_else(|| {
+                // Replace the session heard from least recently.
+                let mut oldest = 0;
+                for (i, h) in self.heartbeats.iter().enumerate() {
+                    if h.map_or(0, |(_, t)| t) < self.heartbeats[oldest].map_or(0, |(_, t)| t) {
+                        oldest = i;
+                    }
+                }
+                oldest
+            });
+        self.heartbeats[slot] = Some((session, now_ns));
     }
 
     /// A mode request from the local operator (CLI, task file). Applied at the next tick; a

@@ -63,11 +63,30 @@ impl Gateway {
         let Some((req, origin, t_req)) = self.pending_mode.take() else {
             return;
         };
-        let moving_ok = self.motion_allowed(now_ns);
+        let station = self.supervising_station(now_ns, origin);
+        // With the link enabled, every motion is supervised by a station that is heard from.
+        let moving_ok = self.motion_allowed(now_ns) && (!self.link_enabled || station.is_some());
         match (req, self.mode) {
             (ModeRequest::Reset, _) => {
                 self.record_safety(out, now_ns, SafetyEvent::ResetRequested);
-                if let Some(blocking) = self.reset_blocker(now_ns) {
+                let station = self.supervising_station(now_ns, origin);
+                let x = self.supervisor.limits().excess(self.last_estimate.q);
+                let reset = ResetToStart::new(&self.reset_cfg, &self.machine, now_ns, x);
+                let path_blocked = reset
+                    .path_violation(self.last_estimate.q, self.supervisor.limits())
+                    .map(|x| {
+                        if x.joint_rad > 0.0 {
+                            Fault::JointLimit
+                        } else {
+                            Fault::Workspace
+                        }
+                    });
+                let blocker = self.reset_blocker(now_ns).or(path_blocked).or_else(|| {
+                    // Reset-to-start moves the machine: with the link enabled, a station must
+                    // be there to supervise it.
+                    (self.link_enabled && station.is_none()).then_some(Fault::LinkLoss)
+                });
+                if let Some(blocking) = blocker {
                     self.record_safety(out, now_ns, SafetyEvent::ResetRejected { blocking });
                     return;
                 }
@@ -75,19 +94,21 @@ impl Gateway {
                 self.supervisor.reset();
                 self.failures = 0;
                 self.runner = None;
-                let x = self.supervisor.limits().excess(self.last_estimate.q);
-                self.reset = Some(ResetToStart::new(&self.reset_cfg, &self.machine, now_ns, x));
-                self.origin = origin;
+                self.reset = Some(reset);
+                self.commander = station;
                 self.set_mode(now_ns, Mode::ResetToStart, out);
             }
             (_, Mode::Faulted) => self.refuse(now_ns, requested_mode(req), out),
-            (ModeRequest::Stop, _) => {
+            (ModeRequest::Stop | ModeRequest::Idle, _) => {
+                // Also when already stopped or idle: the request cancels a waiting goal.
                 self.runner = None;
-                self.set_mode(now_ns, Mode::Stopped, out);
-            }
-            (ModeRequest::Idle, _) => {
-                self.runner = None;
-                self.set_mode(now_ns, Mode::Idle, out);
+                self.pending_goal = None;
+                let to = if req == ModeRequest::Stop {
+                    Mode::Stopped
+                } else {
+                    Mode::Idle
+                };
+                self.set_mode(now_ns, to, out);
             }
             (ModeRequest::Run | ModeRequest::Collect, Mode::ResetToStart) => {
                 self.refuse(now_ns, requested_mode(req), out)
@@ -101,10 +122,12 @@ impl Gateway {
                 }
             }
             (ModeRequest::Run, _) => {
-                self.origin = origin;
+                // Taken before the mode change, which clears a pending goal.
+                let goal = self.pending_goal.take();
+                self.commander = station;
                 self.hold = Segment::hold(now_ns, self.last_estimate.q);
                 self.set_mode(now_ns, Mode::Run, out);
-                match self.pending_goal.take() {
+                match goal {
                     Some(g) => {
                         self.start_goal(now_ns, g, out);
                     }
@@ -115,11 +138,42 @@ impl Gateway {
                 }
             }
             (ModeRequest::Collect, _) => {
-                self.origin = origin;
+                self.commander = station;
                 self.runner = None;
                 self.collector.start(now_ns);
                 self.set_mode(now_ns, Mode::Collect, out);
             }
+        }
+    }
+
+    /// The station that would supervise a motion requested by `origin` now, with the time it
+    /// was last heard:
+    /// - a requesting station that sends heartbeats itself;
+    /// - else the session of the newest heartbeat younger than the link timeout (a one-shot
+    ///   `gateway remote mode run` is a session of its own, the heartbeat process another);
+    /// - else the requesting station itself, which must then keep sending.
+    ///
+    /// `None` for a local request with no live heartbeat, or with the link disabled.
+    pub(super) fn supervising_station(
+        &self,
+        now_ns: u64,
+        origin: Origin,
+    ) -> Option<(SessionId, u64)> {
+        if !self.link_enabled {
+            return None;
+        }
+        let live = |h: &&(SessionId, u64)| now_ns.saturating_sub(h.1) <= self.link_timeout_ns;
+        let beating = self.heartbeats.iter().flatten().filter(live);
+        if let Origin::Link(s) = origin
+            && let Some(own) = beating.clone().find(|h| h.0 == s)
+        {
+            return Some(*own);
+        }
+        let newest = beating.max_by_key(|h| h.1).copied();
+        match origin {
+            _ if newest.is_some() => newest,
+            Origin::Link(s) => Some((s, now_ns)),
+            Origin::Local => None,
         }
     }
 

@@ -30,10 +30,11 @@ impl Gateway {
         if let Some(t) = self.supervisor.valve_feedback(now_ns, &fb, u) {
             self.trip(now_ns, t, out);
         }
-        let link_in_charge = self.link_enabled
-            && matches!(self.mode, Mode::Run | Mode::Collect | Mode::ResetToStart)
-            && self.origin == Origin::Link;
-        if link_in_charge && let Some(t) = self.supervisor.link(now_ns, self.last_link_rx_ns) {
+        // With the link enabled every motion is supervised, whoever asked for it (a task file
+        // run too), and only the supervising station's datagrams count.
+        let supervised = self.link_enabled && self.mode.is_moving();
+        let heard = self.commander.map(|(_, t)| t);
+        if supervised && let Some(t) = self.supervisor.link(now_ns, heard) {
             if !self.link_timed_out {
                 self.link_timed_out = true;
                 out.push_record(Record::Link(LinkRecord {
@@ -185,24 +186,26 @@ impl Gateway {
             _ => None,
         };
         if let Some((u, rpm, src)) = fresh {
-            self.last_cmd = Some((now_ns, u, rpm));
+            self.last_cmd = Some((now_ns, u, rpm, src));
             return Some((u, rpm, src));
         }
-        if self.mode == Mode::Faulted
-            || !matches!(self.mode, Mode::Run | Mode::Collect | Mode::ResetToStart)
-        {
+        if !self.mode.is_moving() {
             return None;
         }
-        // Command freshness: hold the last good command while it is young enough.
+        // Command freshness: hold the last good command of this mode while it is young
+        // enough. With none yet (the mode's first ticks), the valves stay blocked for up to the
+        // same age instead: a mode change never resends an older mode's command and never
+        // trips on its first tick (issue 13 findings 10 and 12).
+        let since_ns = self.last_cmd.map_or(self.mode_since_ns, |c| c.0);
+        let age_ns = now_ns.saturating_sub(since_ns);
         match self.last_cmd {
-            Some((t, u, rpm)) if now_ns.saturating_sub(t) <= self.cmd_max_age_ns => {
+            Some((_, u, rpm, src)) if age_ns <= self.cmd_max_age_ns => {
                 self.held = true;
-                Some((u, rpm, CommandSource::Controller))
+                Some((u, rpm, src))
             }
-            last => {
-                let age = last.map_or(f64::INFINITY, |(t, _, _)| {
-                    now_ns.saturating_sub(t) as f64 * 1e-6
-                });
+            None if age_ns <= self.cmd_max_age_ns => None,
+            _ => {
+                let age = age_ns as f64 * 1e-6;
                 self.trip(
                     now_ns,
                     Trip::new(Fault::CommandStale, age, self.cmd_max_age_ns as f64 * 1e-6),

@@ -108,6 +108,46 @@ impl ResetToStart {
         self.best
     }
 
+    /// The path reset-to-start would drive from `from`, checked against `limits` before it
+    /// starts: every joint following its position loop `q̇ = clamp(k_p · (q_start − q), ±v_max)`
+    /// (what the speed loop tracks), sampled at most 0.5° apart. Once the path is inside the
+    /// limits it must stay inside; from a pose outside them, the part before it first gets
+    /// inside is left to the tick's "excess must not grow" rule and the violation filter,
+    /// which this nominal path does not model. `Some(excess)` of the first sample that leaves
+    /// the limits again (the reset is then refused: issue 13 finding 10).
+    #[must_use]
+    pub fn path_violation(&self, from: [f64; 3], limits: &Limits) -> Option<Excess> {
+        let v_top = self.v_max.iter().copied().fold(0.0f64, f64::max);
+        if !(v_top > 0.0) {
+            return None;
+        }
+        let dt = (PROBE_RAD / v_top).min(0.05);
+        let steps = ((self.timeout_ns as f64 * 1e-9 / dt).ceil() as usize).min(100_000);
+        let mut q = from;
+        let mut inside = limits.excess(q).is_zero();
+        for _ in 0..steps {
+            let mut moved = false;
+            for j in 0..3 {
+                let err = self.start[j] - q[j];
+                if err.abs() > 0.1 * self.tol {
+                    let v = (self.kp * err).clamp(-self.v_max[j], self.v_max[j]);
+                    let dq = v * dt;
+                    q[j] += if dq.abs() > err.abs() { err } else { dq };
+                    moved = true;
+                }
+            }
+            let x = limits.excess(q);
+            if inside && !x.is_zero() {
+                return Some(x);
+            }
+            inside |= x.is_zero();
+            if !moved {
+                break;
+            }
+        }
+        None
+    }
+
     /// The nominal command towards the start pose at `now_ns`.
     fn nominal(&mut self, now_ns: u64, e: &Estimate) -> [f64; 3] {
         let dt = self
@@ -328,6 +368,38 @@ mod tests {
         for j in 0..3 {
             assert!((q[j] - m.start_pose_rad()[j]).abs() <= 1.0 * DEG);
         }
+    }
+
+    #[test]
+    fn a_reset_path_that_leaves_the_workspace_is_found_before_it_is_driven() {
+        // With the boom at 22° this workspace has two pockets along the arm: folded in (jaw
+        // above the ground) and stretched out, with the jaw below the ground margin between
+        // them. Start pose in the stretched pocket.
+        let mut m = machine();
+        m.start_pose_deg = [0.0, 22.0, -50.0];
+        let l = limits();
+        let start = m.start_pose_rad();
+        assert!(l.excess(start).is_zero());
+        let r = ResetToStart::new(&reset_cfg(), &m, 0, Excess::default());
+        assert_eq!(r.path_violation(start, &l), None);
+        // From the stretched pocket and from above, the way back is clear.
+        for from in [[0.2, 22.0, -60.0], [-0.3, 30.0, -55.0], [0.0, 40.0, -45.0]] {
+            let q = [from[0], from[1] * DEG, from[2] * DEG];
+            assert!(l.excess(q).is_zero(), "{from:?}");
+            assert_eq!(r.path_violation(q, &l), None, "{from:?}");
+        }
+        // From the folded pocket the arm would sweep the jaw through the ground.
+        let q = [0.0, 22.0 * DEG, -154.0 * DEG];
+        assert!(l.excess(q).is_zero());
+        let x = r
+            .path_violation(q, &l)
+            .expect("the path leaves the workspace");
+        assert!(x.workspace_m > 0.0 && x.joint_rad == 0.0, "{x:?}");
+        // Starting outside the workspace, only a second exit counts: from below the ground
+        // margin straight up into the stretched pocket is clear.
+        let below = [0.0, 18.0 * DEG, -60.0 * DEG];
+        assert!(!l.excess(below).is_zero());
+        assert_eq!(r.path_violation(below, &l), None);
     }
 
     #[test]
