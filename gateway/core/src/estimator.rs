@@ -178,6 +178,8 @@ struct Slope {
     timeout_ns: u64,
     roll_rad: Option<f64>,
     faults: [Fault; 3],
+    /// Samples in a row bit-identical to the one before.
+    identical: u32,
 }
 
 /// The swing channel.
@@ -188,6 +190,8 @@ struct Swing {
     max_rate_rad_s: f64,
     timeout_ns: u64,
     speed_field_rad_s: f64,
+    /// Samples in a row bit-identical to the one before.
+    identical: u32,
 }
 
 /// The estimate at one tick.
@@ -256,6 +260,7 @@ impl Estimator {
             timeout_ns: u64::from(timeout_ms) * MS,
             roll_rad: None,
             faults,
+            identical: 0,
         };
         Self {
             boom: slope(
@@ -287,6 +292,7 @@ impl Estimator {
                 max_rate_rad_s: vmax[0],
                 timeout_ns: u64::from(s.swing_timeout_ms) * MS,
                 speed_field_rad_s: 0.0,
+                identical: 0,
             },
             v_window_ns: u64::from(s.velocity_window_ms) * MS,
             a_window_ns: u64::from(s.acceleration_window_ms) * MS,
@@ -378,6 +384,7 @@ impl Estimator {
             Inclinometer::Boom => &mut self.boom,
             Inclinometer::Arm => &mut self.arm,
         };
+        ch.identical = identical_run(&ch.ring, p, ch.identical);
         ch.ring.push(t, p);
         ch.roll_rad = roll;
         Ok(())
@@ -412,6 +419,7 @@ impl Estimator {
             Fault::SwingSensorRate,
         )?;
         self.swing.unwrap = unwrap;
+        self.swing.identical = identical_run(&self.swing.ring, angle, self.swing.identical);
         self.swing.ring.push(t, angle);
         self.swing.speed_field_rad_s = r.speed_rad_s;
         Ok(())
@@ -445,6 +453,11 @@ impl Estimator {
             engine_time_ns: self.engine_time_ns(),
             rolls: self.rolls(),
             swing_speed_field: self.swing_speed_field(),
+            identical: [
+                self.swing.identical,
+                self.boom.identical,
+                self.arm.identical,
+            ],
         }
     }
 
@@ -530,6 +543,19 @@ pub struct SensorSnapshot {
     pub rolls: Option<(f64, f64)>,
     /// The swing encoder's own speed field (rad/s) of its newest frame.
     pub swing_speed_field: f64,
+    /// Accepted samples in a row whose raw reading is bit-identical to the one before, per
+    /// sensor `[swing encoder, boom inclinometer, arm inclinometer]` (a frozen sensor repeats
+    /// its last value; a live one moving shows noise and motion).
+    pub identical: [u32; 3],
+}
+
+/// The run of bit-identical samples after adding `v` to `ring`: the decode is deterministic,
+/// so an identical raw reading gives an identical value.
+fn identical_run(ring: &Ring, v: f64, run: u32) -> u32 {
+    match ring.newest() {
+        Some((_, prev)) if prev.to_bits() == v.to_bits() => run.saturating_add(1),
+        _ => 0,
+    }
 }
 
 /// Longest model history the gateway keeps.

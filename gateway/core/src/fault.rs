@@ -34,7 +34,8 @@ pub enum Fault {
     RollMismatch = 13,
     /// The swing encoder's speed field disagrees with its position's derivative.
     SwingSpeedMismatch = 14,
-    /// A joint did not move although its valve was held open (stuck sensor, jammed spool).
+    /// A joint moved less than the slowest plausible motion for its open valve (frozen sensor,
+    /// stalled joint, jammed spool): `safety.response`.
     NoResponse = 15,
     /// The valve driver reports an error state or a state contradicting the command.
     ValveMismatch = 16,
@@ -56,11 +57,14 @@ pub enum Fault {
     BusOff = 24,
     /// Reset-to-start did not reach the start pose in `safety.reset.timeout_s`.
     ResetTimeout = 25,
+    /// A sensor repeated a bit-identical reading while its joint was expected to move
+    /// (`safety.response.identical_samples`).
+    FrozenReading = 26,
 }
 
 impl Fault {
     /// Every fault, in bit order.
-    pub const ALL: [Fault; 26] = [
+    pub const ALL: [Fault; 27] = [
         Self::BoomSensorTimeout,
         Self::ArmSensorTimeout,
         Self::SwingSensorTimeout,
@@ -87,6 +91,7 @@ impl Fault {
         Self::LinkRejects,
         Self::BusOff,
         Self::ResetTimeout,
+        Self::FrozenReading,
     ];
 
     /// Its bit in [`FaultSet::bits`].
@@ -125,6 +130,7 @@ impl Fault {
             Self::LinkRejects => "link_rejects",
             Self::BusOff => "bus_off",
             Self::ResetTimeout => "reset_timeout",
+            Self::FrozenReading => "frozen_reading",
         }
     }
 }

@@ -337,20 +337,27 @@ fn inter_sensor_consistency() {
     );
 }
 
+/// A law holding one valve at `u` (the rest closed) at medium gear.
+fn hold_valve(cfg: &GatewayConfig, joint: usize, u: f64) -> ControlLaw {
+    let mut cmd = [0.0; 3];
+    cmd[joint] = u;
+    ControlLaw::Custom(Box::new(ConstLaw {
+        u: cmd,
+        rpm: cfg.machine.gears_rpm[1],
+    }))
+}
+
 #[test]
-fn stuck_sensor_is_caught_by_the_output_input_mismatch() {
-    // Boom valve held open at 0.6; the boom inclinometer frozen at its current reading: after
-    // `safety.response.timeout_ms` without (seen) motion, NoResponse.
+fn a_frozen_sensor_is_caught_between_the_dead_zone_and_half_opening() {
+    // Issue 13 finding 1: the boom valve at 0.35 (dead zone 0.2; the old check armed at 0.5
+    // only, after 3 s), the boom moving; its inclinometer then repeats its last frame
+    // bit for bit: `frozen_reading` after `identical_samples` samples (10 at 100 Hz).
     let cfg = demo_cfg();
     let m = map(&cfg);
-    let rpm = cfg.machine.gears_rpm[1];
-    let law = ControlLaw::Custom(Box::new(ConstLaw {
-        u: [0.0, 0.6, 0.0],
-        rpm,
-    }));
-    let within = u64::from(cfg.safety.response.timeout_ms) + 40;
-    let mut case = Case::pid(Fault::NoResponse, within).law(law);
-    case.lead_s = 0.1;
+    let within = u64::from(cfg.safety.response.identical_samples) * 10 + 40;
+    assert!(within <= 300);
+    let mut case = Case::pid(Fault::FrozenReading, within).law(hold_valve(&cfg, 1, 0.35));
+    case.lead_s = 1.5;
     run_case(
         case,
         move |s, _| {
@@ -359,6 +366,63 @@ fn stuck_sensor_is_caught_by_the_output_input_mismatch() {
                 let f = frozen.get().unwrap_or(r.pitch);
                 frozen.set(Some(f));
                 r.pitch = f;
+            })));
+        },
+        |s| s.set_rx_filter(None),
+    );
+}
+
+#[test]
+fn a_frozen_swing_encoder_is_caught_while_the_house_accelerates() {
+    let cfg = demo_cfg();
+    let m = map(&cfg);
+    let within = u64::from(cfg.safety.response.identical_samples) * 10 + 40;
+    // Slow enough (< swing_speed_mismatch_deg_s) that the frozen speed field does not give
+    // it away first.
+    let mut case = Case::pid(Fault::FrozenReading, within).law(hold_valve(&cfg, 0, 0.3));
+    case.lead_s = 1.5;
+    let c2 = cfg.clone();
+    run_case(
+        case,
+        move |s, _| {
+            let frozen = std::cell::Cell::new(None);
+            // The whole frame repeats (position and speed field), as a hung encoder sends it.
+            s.set_rx_filter(Some(edit_swing(m, &c2, move |a, v, st| {
+                let f = frozen.get().unwrap_or((a, v));
+                frozen.set(Some(f));
+                (f.0, f.1, st)
+            })));
+        },
+        |s| s.set_rx_filter(None),
+    );
+}
+
+#[test]
+fn a_stuck_sensor_that_still_shows_noise_is_caught_by_the_motion_check() {
+    // The boom inclinometer stuck (a loose mount, a seized pendulum) but still noisy, so no two
+    // readings are identical: the estimate's range must keep up with the slowest plausible
+    // boom motion for the open valve. Reaction: the estimator's 100 ms fit window to forget
+    // the live samples, then at most `timeout_ms`.
+    let cfg = demo_cfg();
+    let m = map(&cfg);
+    let within =
+        u64::from(cfg.safety.response.timeout_ms) + u64::from(cfg.sensors.velocity_window_ms) + 40;
+    let mut case = Case::pid(Fault::NoResponse, within).law(hold_valve(&cfg, 1, 0.35));
+    case.lead_s = 1.5;
+    run_case(
+        case,
+        move |s, _| {
+            let frozen = std::cell::Cell::new(None);
+            let n = std::cell::Cell::new(0u32);
+            s.set_rx_filter(Some(edit_slope(m, Inclinometer::Boom, move |r| {
+                let f = frozen.get().unwrap_or(r.pitch);
+                frozen.set(Some(f));
+                n.set(n.get() + 1);
+                // ±0.02°: the inclinometer's noise, above its 0.01° resolution.
+                let jitter_deg = [0.0, 0.02, -0.01, 0.01, -0.02][n.get() as usize % 5];
+                if let Param::Valid(v) = f.value {
+                    r.pitch.value = Param::Valid(v + jitter_deg * DEG);
+                }
             })));
         },
         |s| s.set_rx_filter(None),

@@ -12,12 +12,32 @@ use crate::error::ConfigError;
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ResponseCheckConfig {
-    /// Only commands at least this large (|u|, beyond the dead zone) count.
-    pub min_command: f64,
-    /// For this long (ms) …
+    /// Armed while |u| exceeds the valve's dead zone (`machine.valve_dead_zone`) by this, and
+    /// the valve's estimated flow (when it reports one) agrees in direction.
+    pub arm_margin: f64,
+    /// Valve, pump and pressure build-up after arming: no motion is expected before (ms).
+    pub delay_ms: u32,
+    /// The slowest plausible joint speed, as a fraction of `machine.max_speed_deg_s` times the
+    /// opening beyond the dead zone (low gear, full load, flow shared between sections).
+    pub speed_fraction: f64,
+    /// The expected speed builds up no faster than this per joint (deg/s²): the house's inertia.
+    pub accel_deg_s2: [f64; 3],
+    /// A window is judged once this much motion is expected (deg) …
+    pub judge_motion_deg: f64,
+    /// … or at the latest this long after it opened (ms), if at least `min_judge_deg` is
+    /// expected by then (less cannot be told from sensor noise: left to the reading check).
     pub timeout_ms: u32,
-    /// … the joint must move at least this much (deg), else the check trips.
-    pub min_motion_deg: f64,
+    /// See `timeout_ms` (deg).
+    pub min_judge_deg: f64,
+    /// The joint must have moved (range of the estimate in the window) at least this fraction
+    /// of the expected motion, else `no_response`.
+    pub min_ratio: f64,
+    /// Raw readings bit-identical this many samples in a row …
+    pub identical_samples: u32,
+    /// The same run while other sections are open too (the joint may be starved of flow).
+    pub identical_samples_shared: u32,
+    /// … while the sensor's joint is expected to move at least this fast (deg/s): `frozen_reading`.
+    pub identical_min_speed_deg_s: f64,
 }
 
 /// `[safety.reset]`: how reset-to-start drives back to the start pose.
@@ -139,23 +159,65 @@ impl SafetyConfig {
             0.1,
             100.0,
         )?;
+        let r = &self.response;
+        in_range("safety.response.arm_margin", r.arm_margin, 0.0, 0.5)?;
+        in_range_u("safety.response.delay_ms", u64::from(r.delay_ms), 0, 2_000)?;
         in_range(
-            "safety.response.min_command",
-            self.response.min_command,
-            0.05,
+            "safety.response.speed_fraction",
+            r.speed_fraction,
+            0.01,
             1.0,
         )?;
+        for (i, a) in r.accel_deg_s2.iter().enumerate() {
+            in_range(
+                [
+                    "safety.response.accel_deg_s2[0]",
+                    "safety.response.accel_deg_s2[1]",
+                    "safety.response.accel_deg_s2[2]",
+                ][i],
+                *a,
+                0.1,
+                10_000.0,
+            )?;
+        }
+        in_range(
+            "safety.response.judge_motion_deg",
+            r.judge_motion_deg,
+            0.05,
+            20.0,
+        )?;
+        // The bound: a frozen sensor is caught within 300 ms of its joint being
+        // expected to move.
         in_range_u(
             "safety.response.timeout_ms",
-            u64::from(self.response.timeout_ms),
-            100,
-            60_000,
+            u64::from(r.timeout_ms),
+            20,
+            300,
         )?;
         in_range(
-            "safety.response.min_motion_deg",
-            self.response.min_motion_deg,
+            "safety.response.min_judge_deg",
+            r.min_judge_deg,
             0.01,
-            20.0,
+            r.judge_motion_deg,
+        )?;
+        in_range("safety.response.min_ratio", r.min_ratio, 0.01, 1.0)?;
+        in_range_u(
+            "safety.response.identical_samples",
+            u64::from(r.identical_samples),
+            2,
+            1_000,
+        )?;
+        in_range_u(
+            "safety.response.identical_samples_shared",
+            u64::from(r.identical_samples_shared),
+            u64::from(r.identical_samples),
+            1_000,
+        )?;
+        in_range(
+            "safety.response.identical_min_speed_deg_s",
+            r.identical_min_speed_deg_s,
+            0.01,
+            1_000.0,
         )?;
         in_range_u(
             "safety.valve_mismatch_ms",

@@ -23,10 +23,13 @@ impl Gateway {
             self.trip(now_ns, t, out);
         }
         let u = self.u_sent;
-        if let Some(t) = self.supervisor.response(now_ns, &e, u) {
+        let fb = self.valve_fb;
+        if let Some(t) = self
+            .supervisor
+            .response(now_ns, &e, u, &fb, sensors.identical)
+        {
             self.trip(now_ns, t, out);
         }
-        let fb = self.valve_fb;
         if let Some(t) = self.supervisor.valve_feedback(now_ns, &fb, u) {
             self.trip(now_ns, t, out);
         }

@@ -10,7 +10,9 @@
 //! | plausibility: range | per frame | `safety.{boom,arm}_pitch_range_deg` |
 //! | plausibility: rate vs actuator speed | per frame | `safety.rate_margin`, `jump_noise_deg`, `machine.max_speed_deg_s` |
 //! | inter-sensor consistency | roll agreement, encoder speed field vs position | `safety.roll_mismatch_max_deg`, `swing_speed_mismatch_deg_s` |
-//! | output/input mismatch | valve held open, joint not moving; valve feedback | `safety.response.*`, `valve_mismatch_ms` |
+//! | output/input mismatch (frozen sensor, stalled joint) | motion against the slowest plausible for the open valve, armed just above the dead zone, judged within ≤ 300 ms ([`response`]) | `safety.response.*` |
+//! | frozen reading | raw readings bit-identical while the joint is expected to move ([`response`]) | `safety.response.identical_*` |
+//! | valve feedback | driver error state; flow against the command | `valve_mismatch_ms`, `valve_mismatch_flow` |
 //! | joint limits | every tick | `machine.*_limits_deg` |
 //! | Cartesian workspace (FK) | every tick ([`limits`]) | `[workspace]` |
 //! | command freshness | age of the command in the frames | `safety.command_max_age_ms` |
@@ -36,6 +38,7 @@
 )]
 
 pub mod reset;
+pub mod response;
 
 use crate::config::limits;
 pub use crate::fault::{Fault, FaultSet};
@@ -156,10 +159,7 @@ pub struct Supervisor {
     max_overruns: u32,
     overrun_bits: u64,
     last_tick_ns: Option<u64>,
-    response_min_u: f64,
-    response_timeout_ns: u64,
-    response_min_motion: f64,
-    response: [Option<(u64, f64)>; 3],
+    response: response::ResponseCheck,
     valve_mismatch_ns: u64,
     valve_mismatch_flow: f64,
     valve_mismatch_since: [Option<u64>; 3],
@@ -209,10 +209,11 @@ impl Supervisor {
             max_overruns: s.max_overruns,
             overrun_bits: 0,
             last_tick_ns: None,
-            response_min_u: s.response.min_command,
-            response_timeout_ns: u64::from(s.response.timeout_ms) * MS,
-            response_min_motion: s.response.min_motion_deg * DEG,
-            response: [None; 3],
+            response: response::ResponseCheck::new(
+                &s.response,
+                &cfg.machine,
+                s.valve_mismatch_flow,
+            ),
             valve_mismatch_ns: u64::from(s.valve_mismatch_ms) * MS,
             valve_mismatch_flow: s.valve_mismatch_flow,
             valve_mismatch_since: [None; 3],
@@ -413,30 +414,20 @@ impl Supervisor {
             .map(|v| Trip::new(Fault::Workspace, v.excess, 0.0))
     }
 
-    /// Output/input mismatch: a valve held at `|u| ≥ min_command` while its joint moves less
-    /// than `min_motion` for `timeout`.
-    pub fn response(&mut self, now_ns: u64, e: &Estimate, u_sent: [f64; 3]) -> Option<Trip> {
-        for j in 0..3 {
-            if !(u_sent[j].abs() >= self.response_min_u) || !e.valid[j] {
-                self.response[j] = None;
-                continue;
-            }
-            match self.response[j] {
-                None => self.response[j] = Some((now_ns, e.q[j])),
-                Some((t0, q0)) => {
-                    if (e.q[j] - q0).abs() >= self.response_min_motion {
-                        self.response[j] = Some((now_ns, e.q[j]));
-                    } else if now_ns.saturating_sub(t0) >= self.response_timeout_ns {
-                        return Some(Trip::new(
-                            Fault::NoResponse,
-                            (e.q[j] - q0).abs() / DEG,
-                            self.response_min_motion / DEG,
-                        ));
-                    }
-                }
-            }
-        }
-        None
+    /// Plausibility of command, valve flow and joint motion ([`response`]): `no_response`
+    /// when a joint moves less than the slowest plausible motion for its open valve,
+    /// `frozen_reading` when a sensor repeats a bit-identical reading while its joint is
+    /// expected to move.
+    pub fn response(
+        &mut self,
+        now_ns: u64,
+        e: &Estimate,
+        u_sent: [f64; 3],
+        fb: &[Option<ValveFeedback>; 3],
+        identical: [u32; 3],
+    ) -> Option<Trip> {
+        self.response
+            .check(now_ns, e.q, e.valid, u_sent, fb, identical)
     }
 
     /// Valve driver feedback against the command sent: an error state trips at once; a flow
@@ -514,7 +505,7 @@ impl Supervisor {
     /// the transport clears).
     pub fn reset(&mut self) {
         self.overrun_bits = 0;
-        self.response = [None; 3];
+        self.response.reset();
         self.valve_mismatch_since = [None; 3];
         self.rejects = [0; 64];
     }
