@@ -34,7 +34,8 @@ pub enum Fault {
     RollMismatch = 13,
     /// The swing encoder's speed field disagrees with its position's derivative.
     SwingSpeedMismatch = 14,
-    /// A joint did not move although its valve was held open (stuck sensor, jammed spool).
+    /// A joint moved less than the slowest plausible motion for its open valve (frozen sensor,
+    /// stalled joint, jammed spool): `safety.response`.
     NoResponse = 15,
     /// The valve driver reports an error state or a state contradicting the command.
     ValveMismatch = 16,
@@ -64,11 +65,14 @@ pub enum Fault {
     /// The MCAP log stopped: a write error (disk full, I/O error) or the free-space guard
     /// (`logging.min_free_mb`). No motion without a record of it.
     LogFailure = 27,
+    /// A sensor repeated a bit-identical reading while its joint was expected to move
+    /// (`safety.response.identical_samples`).
+    FrozenReading = 28,
 }
 
 impl Fault {
     /// Every fault, in bit order.
-    pub const ALL: [Fault; 28] = [
+    pub const ALL: [Fault; 29] = [
         Self::BoomSensorTimeout,
         Self::ArmSensorTimeout,
         Self::SwingSensorTimeout,
@@ -97,6 +101,7 @@ impl Fault {
         Self::ResetTimeout,
         Self::LinkFlood,
         Self::LogFailure,
+        Self::FrozenReading,
     ];
 
     /// Its bit in [`FaultSet::bits`].
@@ -137,6 +142,7 @@ impl Fault {
             Self::ResetTimeout => "reset_timeout",
             Self::LinkFlood => "link_flood",
             Self::LogFailure => "log_failure",
+            Self::FrozenReading => "frozen_reading",
         }
     }
 }
