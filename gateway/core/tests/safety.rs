@@ -132,6 +132,12 @@ fn run_case(
         "trip after {} ms",
         (t_trip - t_inject) / MS
     );
+    // The measured reaction, for the closing notes and the validation report (`--nocapture`).
+    println!(
+        "{{\"fault\":\"{}\",\"reaction_ms\":{},\"bound_ms\":{within_ms}}}",
+        expect.name(),
+        (t_trip - t_inject) / MS
+    );
     sim.run_for(0.2, &mut log.sink());
     assert_safe_from(
         &log,
