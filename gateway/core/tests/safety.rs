@@ -599,6 +599,16 @@ fn controller_nan_out_of_range_error_and_overrun_never_reach_a_valve() {
             })
             .unwrap();
         assert_eq!(bad.t_ns, t, "{inject}");
+        // Logged under its own reason (a NaN also fails the range check: the finite check
+        // must come first, or the log would blame the range).
+        use gateway_core::record::StepOutcome as O;
+        let want = match inject {
+            "nan" | "inf" => O::NonFinite,
+            "range" => O::OutOfRange,
+            "error" => O::Error,
+            _ => O::OverBudget,
+        };
+        assert_eq!(bad.outcome, want, "{inject}");
         assert_safe_from(
             &log,
             &map(&cfg),
