@@ -7,6 +7,10 @@
 //! files are missing or unusable (before the training issue ships one), the demo runs the PID
 //! baseline instead and says so in the table and in the JSON (`controller`,
 //! `controller_fallback`), never silently.
+//!
+//! Beside it the demo runs the same task with the PID baseline at each fixed gear (no log, no
+//! plot; the same plant, payload and settle), so the summary shows the NMPC's figures against
+//! the baseline it has to beat (issue 12).
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -37,6 +41,56 @@ pub struct DemoReport {
     pub png: PathBuf,
     /// Whether the plot has its labels (a font was found).
     pub png_labelled: bool,
+    /// The same task with the PID baseline at low, medium and high gear.
+    pub baselines: Vec<Baseline>,
+}
+
+/// One PID baseline run of the demo task.
+#[derive(Debug, Clone)]
+pub struct Baseline {
+    /// `pid_low`, `pid_medium`, `pid_high`.
+    pub name: &'static str,
+    /// Its outcome.
+    pub task: TaskReport,
+}
+
+/// The largest final waypoint error of a run (rad; NaN without waypoints).
+fn max_final_error(t: &TaskReport) -> f64 {
+    t.waypoints
+        .iter()
+        .map(|w| w.final_error_rad)
+        .fold(f64::NAN, f64::max)
+}
+
+/// The demo task with the PID at each gear.
+fn baselines(
+    cfg: &GatewayConfig,
+    goal: &drivers::link::Goal,
+    settle_s: f64,
+    max_s: f64,
+) -> Result<Vec<Baseline>, GatewayError> {
+    use controller::config::Gear;
+    let Some(pid) = &cfg.controller.pid else {
+        return Ok(Vec::new());
+    };
+    let mut out = Vec::new();
+    for (name, gear) in [
+        ("pid_low", Gear::Low),
+        ("pid_medium", Gear::Medium),
+        ("pid_high", Gear::High),
+    ] {
+        let mut c = cfg.clone();
+        c.controller.pid = Some(controller::config::PidConfig {
+            gear,
+            ..pid.clone()
+        });
+        let law =
+            gateway_core::control::ControlLaw::Pid(gateway_core::control::ControlLaw::pid(&c)?);
+        let mut sim = Simulation::new(&c, law, GatewayOptions::default())?;
+        let task = sim.run_task(goal.clone(), settle_s, max_s, &mut |_| {});
+        out.push(Baseline { name, task });
+    }
+    Ok(out)
 }
 
 /// Runs the demo with `cfg`, writing the log and the plot into `out_dir`.
@@ -59,6 +113,7 @@ pub fn run(cfg: &GatewayConfig, out_dir: &Path) -> Result<DemoReport, GatewayErr
             rule: "the demo needs a [sim] table (max_duration_s, settle_s)".into(),
         })
     })?;
+    let baselines = baselines(cfg, &task.goal, sim_cfg.settle_s, sim_cfg.max_duration_s)?;
     let (law, controller, controller_fallback) = gateway_core::control::law_with_fallback(cfg)?;
     let mut sim = Simulation::new(cfg, law, GatewayOptions::default())?;
 
@@ -144,6 +199,7 @@ pub fn run(cfg: &GatewayConfig, out_dir: &Path) -> Result<DemoReport, GatewayErr
         log,
         png,
         png_labelled,
+        baselines,
     })
 }
 
@@ -181,6 +237,25 @@ pub fn table(r: &DemoReport) -> String {
             w.settle_s
         ));
     }
+    if !r.baselines.is_empty() {
+        s.push_str(
+            "\n  the same task         time (s)  energy (kJ)  max final error (rad)  completed\n",
+        );
+        let row = |name: &str, t: &TaskReport| {
+            format!(
+                "  {:<20} {:>9.1}  {:>11.1}  {:>21.4}  {}\n",
+                name,
+                t.duration_s,
+                t.engine_energy_j * 1e-3,
+                max_final_error(t),
+                if t.completed { "yes" } else { "NO" }
+            )
+        };
+        s.push_str(&row(&format!("{} (this run)", r.controller), t));
+        for b in &r.baselines {
+            s.push_str(&row(b.name, &b.task));
+        }
+    }
     s.push_str(&format!(
         "\n  flow efficiency      {:.3}\n  engine energy        {:.1} kJ\n  tick p50 / p99       {:.3} / {:.3} ms\n  faults               {}\n  MCAP                 {} ({} messages, {} bytes)\n  plot                 {}{}\n",
         t.flow_efficiency,
@@ -203,7 +278,9 @@ pub fn table(r: &DemoReport) -> String {
 
 /// The JSON line: `task_completed`, `waypoints` (each with `final_error_rad` and `settle_s`),
 /// `flow_efficiency`, `engine_energy` (J), `tick_ms_p50`, `tick_ms_p99`, `faults`, `mcap`,
-/// and `png`, `controller`, `controller_fallback`, `duration_s`, `realtime_factor`.
+/// and `png`, `controller`, `controller_fallback`, `duration_s`, `realtime_factor`,
+/// `max_final_error_rad`, and `baselines` (the PID at each gear: `controller`,
+/// `task_completed`, `duration_s`, `engine_energy`, `max_final_error_rad`, `faults`).
 #[must_use]
 pub fn json(r: &DemoReport) -> String {
     let t = &r.task;
@@ -241,6 +318,15 @@ pub fn json(r: &DemoReport) -> String {
         "controller_fallback": r.controller_fallback,
         "duration_s": num(t.duration_s),
         "realtime_factor": num(t.realtime_factor),
+        "max_final_error_rad": num(max_final_error(t)),
+        "baselines": r.baselines.iter().map(|b| serde_json::json!({
+            "controller": b.name,
+            "task_completed": b.task.completed,
+            "duration_s": num(b.task.duration_s),
+            "engine_energy": num(b.task.engine_energy_j),
+            "max_final_error_rad": num(max_final_error(&b.task)),
+            "faults": b.task.fault_names,
+        })).collect::<Vec<_>>(),
     })
     .to_string()
 }

@@ -20,6 +20,21 @@ fn demo_log_reads_back_and_replays_bit_for_bit() {
     assert!(r.task.waypoints.iter().all(|w| w.final_error_rad <= 0.02));
     assert!(r.png.is_file());
 
+    // The PID at each gear beside it: the run at the configured gear is this very run
+    // (deterministic lockstep), so its figures must match exactly.
+    let names: Vec<_> = r.baselines.iter().map(|b| b.name).collect();
+    assert_eq!(names, ["pid_low", "pid_medium", "pid_high"]);
+    assert!(r.baselines.iter().all(|b| b.task.completed));
+    let gear = cfg.controller.pid.as_ref().unwrap().gear;
+    let same = &r.baselines[controller::config::Gear::ALL
+        .iter()
+        .position(|g| *g == gear)
+        .unwrap()];
+    assert_eq!(same.task.duration_s, r.task.duration_s);
+    assert_eq!(same.task.engine_energy_j, r.task.engine_energy_j);
+    let table = gateway::demo::table(&r);
+    assert!(table.contains("pid_low") && table.contains("pid_high"), "{table}");
+
     // JSON line: the documented keys.
     let j: serde_json::Value = serde_json::from_str(&gateway::demo::json(&r)).unwrap();
     for k in [
@@ -31,9 +46,12 @@ fn demo_log_reads_back_and_replays_bit_for_bit() {
         "tick_ms_p99",
         "faults",
         "mcap",
+        "max_final_error_rad",
+        "baselines",
     ] {
         assert!(j.get(k).is_some(), "missing {k}");
     }
+    assert_eq!(j["baselines"].as_array().unwrap().len(), 3);
     for w in j["waypoints"].as_array().unwrap() {
         assert!(w["final_error_rad"].is_number() && w["settle_s"].is_number());
     }
