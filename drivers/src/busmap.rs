@@ -165,6 +165,22 @@ impl BusMap {
         Ok(BusMessage::Foreign(id))
     }
 
+    /// `true` if `frame` carries the gateway's source address on one of the gateway's
+    /// command PGNs: a valve command for any section (mapped or not), a TSC1 to any
+    /// destination, the payload command. Whether it decodes does not matter: the gateway
+    /// receiving such a frame means another node is commanding in its name. Never panics.
+    #[must_use]
+    pub fn is_gateway_command(&self, frame: &CanFrame) -> bool {
+        let Ok(id) = J1939Id::from_frame(frame) else {
+            return false;
+        };
+        let pgn = id.pgn();
+        id.source() == self.cfg.gateway_address
+            && ((PGN_COMMAND_BASE..=PGN_COMMAND_BASE + u32::from(MAX_SECTION)).contains(&pgn)
+                || pgn == PGN_TSC1
+                || pgn == self.cfg.payload.pgn)
+    }
+
     const fn gateway_tx(&self, priority: u8) -> Tx {
         Tx {
             priority,
@@ -548,6 +564,31 @@ mod tests {
             if let Ok(f) = CanFrame::new(if ext { id } else { id & 0x7FF }, ext, &data) {
                 let _ = m.classify(&f);
             }
+        }
+    }
+    // Issue 13, finding 11.
+    #[test]
+    fn gateway_commands_are_recognised_whether_or_not_they_decode() {
+        let m = BusMap::new(BusConfig::default()).unwrap();
+        for f in m.safe_state(3) {
+            assert!(m.is_gateway_command(&f), "{f:?}");
+        }
+        let p = m.encode_payload(&PayloadCommand::Release { ramp_ms: 10 });
+        assert!(m.is_gateway_command(&p));
+        // Short valve command, unmapped section 9, TSC1 to another destination.
+        for id in [0x0CFE_3127u32, 0x0CFE_3927, 0x0C00_0527] {
+            let f = CanFrame::new(id, true, &[0, 1, 2]).unwrap();
+            assert!(m.is_gateway_command(&f), "{id:#x}");
+        }
+        // Other sources, other PGNs, 11-bit frames.
+        for (id, ext) in [
+            (0x0CFE_3128u32, true),
+            (0x18EE_FF27, true),
+            (0x0CFE_1080, true),
+            (0x027, false),
+        ] {
+            let f = CanFrame::new(id, ext, &[0; 8]).unwrap();
+            assert!(!m.is_gateway_command(&f), "{id:#x}");
         }
     }
 }

@@ -56,11 +56,22 @@ pub enum Fault {
     BusOff = 24,
     /// Reset-to-start did not reach the start pose in `safety.reset.timeout_s`.
     ResetTimeout = 25,
+    /// A frame on one of the gateway's command PGNs (valve command, TSC1, payload) carrying
+    /// the gateway's own source address arrived: another node is commanding in our name.
+    /// SocketCAN never delivers a socket's own frames back to it (`CAN_RAW_RECV_OWN_MSGS`
+    /// off), so any such frame is someone else's.
+    ForeignCommander = 26,
+    /// The previous run did not end in an orderly shutdown (crash, kill, power loss): restored
+    /// from the state file at start (`safety.state_file`).
+    UncleanShutdown = 27,
+    /// The persisted safety state (`safety.state_file`) could not be read, parsed or
+    /// written: at start the gateway cannot know what was latched, so it comes up faulted.
+    StateFile = 28,
 }
 
 impl Fault {
     /// Every fault, in bit order.
-    pub const ALL: [Fault; 26] = [
+    pub const ALL: [Fault; 29] = [
         Self::BoomSensorTimeout,
         Self::ArmSensorTimeout,
         Self::SwingSensorTimeout,
@@ -87,6 +98,9 @@ impl Fault {
         Self::LinkRejects,
         Self::BusOff,
         Self::ResetTimeout,
+        Self::ForeignCommander,
+        Self::UncleanShutdown,
+        Self::StateFile,
     ];
 
     /// Its bit in [`FaultSet::bits`].
@@ -125,7 +139,16 @@ impl Fault {
             Self::LinkRejects => "link_rejects",
             Self::BusOff => "bus_off",
             Self::ResetTimeout => "reset_timeout",
+            Self::ForeignCommander => "foreign_commander",
+            Self::UncleanShutdown => "unclean_shutdown",
+            Self::StateFile => "state_file",
         }
+    }
+
+    /// The fault named `name` ([`Fault::name`]), if any.
+    #[must_use]
+    pub fn from_name(name: &str) -> Option<Self> {
+        Self::ALL.into_iter().find(|f| f.name() == name)
     }
 }
 
@@ -205,5 +228,9 @@ mod tests {
             [Fault::BoomSensorTimeout, Fault::BusOff]
         );
         assert_eq!(s.bits(), 1 | 1 << 24);
+        for f in Fault::ALL {
+            assert_eq!(Fault::from_name(f.name()), Some(f));
+        }
+        assert_eq!(Fault::from_name("no_such_fault"), None);
     }
 }

@@ -826,3 +826,82 @@ fn goals_outside_the_limits_are_refused_not_driven_into_a_trip() {
     assert_eq!(sim.gateway().waypoint_results().len(), 0);
     assert!(!sim.gateway().task_done());
 }
+
+// Issue 13, finding 11: a second node on the bus commanding the valves or the engine with
+// the gateway's own source address. SocketCAN does not hand a socket its own frames, so any
+// such frame that arrives is someone else's: it trips `foreign_commander` and the safe state
+// goes out in the same tick.
+
+/// A valve command for the boom from "us" (our source address), as a second master sends it.
+fn foreign_valve_command(cfg: &GatewayConfig) -> CanFrame {
+    map(cfg).encode_valve_command(
+        Joint::Boom,
+        &drivers::valve::ValveCommand::from_u(0.8, drivers::valve::FailSafeMode::Block),
+    )
+}
+
+fn inject_frame(f: CanFrame) -> impl FnOnce(&mut Simulation, &mut Log) {
+    move |s, _| {
+        assert_eq!(
+            s.gateway().counters().can_rx_own_address,
+            0,
+            "own frames echoed"
+        );
+        let t = s.now_ns();
+        let (g, out) = s.gateway_and_outputs();
+        g.handle_can(t, 0, &f, Some(t), out);
+    }
+}
+
+#[test]
+fn a_valve_command_with_our_source_address_trips_foreign_commander() {
+    let cfg = demo_cfg();
+    let f = foreign_valve_command(&cfg);
+    assert_eq!(source(&f), cfg.bus.gateway_address);
+    let (sim, _) = run_case(
+        Case::pid(Fault::ForeignCommander, 20),
+        inject_frame(f),
+        |_| {},
+    );
+    assert_eq!(sim.gateway().counters().can_rx_own_address, 1);
+}
+
+#[test]
+fn a_tsc1_with_our_source_address_trips_foreign_commander() {
+    let cfg = demo_cfg();
+    let f = map(&cfg).encode_tsc1(&drivers::engine::Tsc1::speed(1800.0, 3, 0));
+    assert_eq!(source(&f), cfg.bus.gateway_address);
+    run_case(
+        Case::pid(Fault::ForeignCommander, 20),
+        inject_frame(f),
+        |_| {},
+    );
+}
+
+#[test]
+fn a_malformed_or_unmapped_command_with_our_source_address_also_trips() {
+    let cfg = demo_cfg();
+    let good = foreign_valve_command(&cfg);
+    // Wrong DLC: does not decode, still someone commanding in our name.
+    let short = CanFrame::new(good.id(), true, &good.data()[..3]).unwrap();
+    // A valve section none of our joints uses (PGN 0xFE30 + 9).
+    let unmapped = CanFrame::new(
+        (good.id() & !0x0000_FF00) | ((0x39) << 8),
+        true,
+        good.data(),
+    )
+    .unwrap();
+    for f in [short, unmapped] {
+        let mut sim = sim_with(&cfg, pid_law(&cfg), false, 1.0);
+        assert!(sim.gateway().faults().is_empty());
+        let t = sim.now_ns();
+        let (g, out) = sim.gateway_and_outputs();
+        g.handle_can(t, 0, &f, Some(t), out);
+        sim.run_for(0.1, &mut |_| {});
+        assert_eq!(sim.gateway().mode(), Mode::Faulted, "{f:?}");
+        assert!(
+            sim.gateway().faults().contains(Fault::ForeignCommander),
+            "{f:?}"
+        );
+    }
+}

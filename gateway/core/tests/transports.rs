@@ -140,3 +140,37 @@ async fn channel_bus_stamps_frames_with_the_send_time() {
         None
     );
 }
+
+// Issue 13, finding 11: a frame with the gateway's own source address on a command PGN trips
+// `foreign_commander`, because SocketCAN never hands a socket its own frames. The in-process
+// buses must behave the same: what the gateway sends reaches the peer only, never the
+// gateway's own receive side.
+#[tokio::test(flavor = "current_thread")]
+async fn in_process_buses_do_not_echo_the_gateways_own_frames() {
+    let map = drivers::BusMap::new(drivers::BusConfig::default()).unwrap();
+    let own = map.safe_state(0);
+    // The real-time channel pair.
+    let (port, mut peer) = channel::pair(16);
+    let mut t = Transport::from_port(CanPort::Channel(port), "sim");
+    for f in &own {
+        assert!(map.is_gateway_command(f));
+        assert!(t.send(f));
+    }
+    t.flush();
+    for f in &own {
+        assert_eq!(peer.try_recv().map(|(g, _)| g), Some(*f));
+    }
+    assert!(
+        tokio::time::timeout(Duration::from_millis(50), t.recv())
+            .await
+            .is_err(),
+        "the channel echoed a frame to the gateway"
+    );
+    // The lockstep simulation's bus.
+    let mut bus = gateway_core::sim::InProcessBus::new();
+    for f in &own {
+        bus.send_to_plant(0, *f);
+    }
+    assert!(bus.recv_gateway().is_none());
+    assert_eq!(bus.recv_plant().map(|(_, f)| f), Some(own[0]));
+}

@@ -113,7 +113,8 @@ pub struct Counters {
     pub can_rx_malformed: u64,
     /// Frames that failed a plausibility check.
     pub can_rx_rejected: u64,
-    /// Frames that carried the gateway's own source address (another master, or loopback).
+    /// Frames on the gateway's command PGNs that carried its own source address: another node
+    /// commanding in its name (each trips `foreign_commander`).
     pub can_rx_own_address: u64,
     /// Frames sent.
     pub can_tx: u64,
@@ -495,6 +496,16 @@ impl Gateway {
             bus,
             frame: *frame,
         }));
+        if self.busmap.is_gateway_command(frame) {
+            // Our source address on a command PGN: SocketCAN never hands a socket its own
+            // frames (`CAN_RAW_RECV_OWN_MSGS` is off, and the in-process buses do not echo),
+            // so another node is commanding the valves or the engine in our name. Checked
+            // before decoding: a malformed or unmapped one is just as foreign.
+            self.counters.can_rx_own_address += 1;
+            let sa = f64::from(self.busmap.config().gateway_address);
+            self.trip(now_ns, Trip::new(Fault::ForeignCommander, sa, sa), out);
+            return;
+        }
         let msg = match self.busmap.classify(frame) {
             Ok(m) => m,
             Err(DecodeError::NotExtended(_)) => {
@@ -533,9 +544,14 @@ impl Gateway {
                 Ok(())
             }
             BusMessage::ValveCommand { .. } | BusMessage::Tsc1(_) | BusMessage::Payload(_) => {
-                // Our own address on the bus: another master, or our frames looped back.
+                // Unreachable in practice: `is_gateway_command` caught these above.
                 self.counters.can_rx_own_address += 1;
-                Ok(())
+                let sa = f64::from(self.busmap.config().gateway_address);
+                Err(crate::estimator::SampleFault {
+                    fault: Fault::ForeignCommander,
+                    value: sa,
+                    limit: sa,
+                })
             }
             BusMessage::Foreign(_) => {
                 self.counters.can_rx_foreign += 1;

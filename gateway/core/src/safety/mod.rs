@@ -19,6 +19,7 @@
 //! | remote-link loss | heartbeat age | `safety.link_timeout_ms` |
 //! | forged / replayed datagrams | rejects in a window | `safety.link_rejects_to_trip`, `link_reject_window_ms` |
 //! | bus-off | transport event | – |
+//! | no second node commanding in our name | any frame on a command PGN (valve command, TSC1, payload) with our source address trips `foreign_commander` (the kernel filter passes them; the socket never receives its own frames) | `bus.gateway_address` |
 //! | output saturation and rate limit | [`OutputFilter`] | `safety.u_max`, `u_rate_max_per_s` |
 //!
 //! Any trip latches in [`Latch`]; the gateway then commands the safe state within the same tick

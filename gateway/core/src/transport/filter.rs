@@ -5,8 +5,8 @@
 //! Constants are those of `<linux/can.h>` and `<linux/can/error.h>`.
 
 use drivers::BusMap;
-use drivers::engine::PGN_EEC1;
-use drivers::valve::PGN_ESTIMATED_FLOW_BASE;
+use drivers::engine::{PGN_EEC1, PGN_TSC1};
+use drivers::valve::{MAX_SECTION, PGN_COMMAND_BASE, PGN_ESTIMATED_FLOW_BASE};
 
 /// `CAN_EFF_FLAG`: the id is 29 bits.
 pub const CAN_EFF_FLAG: u32 = 0x8000_0000;
@@ -62,6 +62,9 @@ pub const ERROR_FILTER_MASK: u32 = CAN_ERR_TX_TIMEOUT
 /// J1939 fields a filter keys on: PGN (with EDP/DP) and source address, any priority.
 const J1939_PGN_SA_MASK: u32 = 0x03FF_FFFF;
 
+// The valve-command filter leaves the low nibble of PS free: sections 0..=15.
+const _: () = assert!(PGN_COMMAND_BASE & 0xF == 0 && MAX_SECTION == 0xF);
+
 /// One `CAN_RAW_FILTER` entry: a frame passes if `frame_id & mask == id & mask`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct RawFilter {
@@ -79,11 +82,16 @@ fn j1939(pgn: u32, source: u8) -> RawFilter {
 }
 
 /// The frames the gateway reads: both inclinometers (their configured message), the swing
-/// encoder, the valve driver's estimated flow for the three mapped sections, and EEC1 from
-/// the engine. Everything else on the bus (other ECUs, the gateway's own commands) is dropped
-/// in the kernel, so it costs no wake-up. Every entry also requires `CAN_EFF_FLAG`.
+/// encoder, the valve driver's estimated flow for the three mapped sections, EEC1 from
+/// the engine, and every frame on the gateway's own command PGNs (valve command of any
+/// section, TSC1 to any destination, payload) that carries the gateway's source address.
+/// The socket does not receive its own frames (`CAN_RAW_RECV_OWN_MSGS` stays off, the
+/// kernel default, which [`super::socketcan`] sets explicitly), so one of those arriving is a
+/// second node commanding in our name: the core trips `foreign_commander`. Everything else on
+/// the bus (other ECUs) is dropped in the kernel, so it costs no wake-up. Every entry also
+/// requires `CAN_EFF_FLAG`.
 #[must_use]
-pub fn rx_filters(map: &BusMap) -> [RawFilter; 7] {
+pub fn rx_filters(map: &BusMap) -> [RawFilter; 10] {
     let c = map.config();
     let flow = |j: drivers::Joint| {
         j1939(
@@ -105,6 +113,18 @@ pub fn rx_filters(map: &BusMap) -> [RawFilter; 7] {
         flow(drivers::Joint::Boom),
         flow(drivers::Joint::Arm),
         j1939(PGN_EEC1, c.engine.source_address),
+        // Valve commands for sections 0..=15 (PGN 0xFE30..=0xFE3F: the low nibble of PS is
+        // free) from our address.
+        RawFilter {
+            id: CAN_EFF_FLAG | (PGN_COMMAND_BASE << 8) | u32::from(c.gateway_address),
+            mask: CAN_EFF_FLAG | (J1939_PGN_SA_MASK & !(u32::from(MAX_SECTION) << 8)),
+        },
+        // TSC1 (PGN 0, PDU1) from our address to any destination (PS free).
+        RawFilter {
+            id: CAN_EFF_FLAG | (PGN_TSC1 << 8) | u32::from(c.gateway_address),
+            mask: CAN_EFF_FLAG | (J1939_PGN_SA_MASK & !0xFF00),
+        },
+        j1939(c.payload.pgn, c.gateway_address),
     ]
 }
 
@@ -301,14 +321,52 @@ mod tests {
             assert!(passes(&f, CAN_EFF_FLAG | 0x0CFE_1080 | (s << 8)));
         }
         assert!(passes(&f, CAN_EFF_FLAG | 0x0CF0_0400));
-        // Not for us: section 3 flow, our own valve commands and TSC1, SSI from the boom
-        // (configured SSI2), EEC1 from another ECU, the same id as an 11-bit frame.
+        // Not for us: section 3 flow, SSI from the boom (configured SSI2), EEC1 from another
+        // ECU, the same id as an 11-bit frame.
         assert!(!passes(&f, CAN_EFF_FLAG | 0x0CFE_1380));
-        assert!(!passes(&f, CAN_EFF_FLAG | 0x0CFE_3127));
-        assert!(!passes(&f, CAN_EFF_FLAG | 0x0C00_0027));
         assert!(!passes(&f, CAN_EFF_FLAG | 0x0CF0_13E2));
         assert!(!passes(&f, CAN_EFF_FLAG | 0x0CF0_0401));
         assert!(!passes(&f, 0x0E2));
+    }
+
+    // Issue 13, finding 11: frames with our own source address on the command PGNs come from
+    // a second node (the kernel never loops our own frames back to our socket); they must
+    // reach the core, which trips `foreign_commander`.
+    #[test]
+    fn filters_pass_commands_carrying_our_source_address() {
+        let m = map();
+        let f = rx_filters(&m);
+        // Valve commands (PGN 0xFE30 + section) from 0x27: every section, any priority.
+        for s in 0..16u32 {
+            assert!(
+                passes(&f, CAN_EFF_FLAG | 0x0CFE_3027 | (s << 8)),
+                "section {s}"
+            );
+            assert!(
+                passes(&f, CAN_EFF_FLAG | 0x18FE_3027 | (s << 8)),
+                "section {s}"
+            );
+        }
+        // TSC1 (PGN 0, PDU1) from 0x27 to the engine (0x00) and to any other destination.
+        assert!(passes(&f, CAN_EFF_FLAG | 0x0C00_0027));
+        assert!(passes(&f, CAN_EFF_FLAG | 0x0C00_0327));
+        // The payload command from 0x27.
+        let p = m.encode_payload(&drivers::payload::PayloadCommand::Release { ramp_ms: 100 });
+        assert!(passes(&f, CAN_EFF_FLAG | p.id()), "{p:?}");
+        // Every frame the gateway itself encodes would pass (so any copy of them that
+        // arrives is seen).
+        for fr in m.safe_state(0) {
+            assert!(passes(&f, CAN_EFF_FLAG | fr.id()), "{fr:?}");
+        }
+        // The same PGNs from other addresses still do not wake the gateway, nor other PGNs
+        // from 0x27 (address claim is issue 16), nor valve commands beyond the command range.
+        assert!(!passes(&f, CAN_EFF_FLAG | 0x0CFE_3128));
+        assert!(!passes(&f, CAN_EFF_FLAG | 0x0C00_0028));
+        assert!(!passes(&f, CAN_EFF_FLAG | 0x18EE_FF27));
+        assert!(!passes(&f, CAN_EFF_FLAG | 0x0CFE_4027));
+        assert!(!passes(&f, CAN_EFF_FLAG | 0x0CFE_2027));
+        // A PDU1 frame whose PF is not 0 from 0x27 (PGN 0x0100 with a destination) does not pass.
+        assert!(!passes(&f, CAN_EFF_FLAG | 0x0C01_0027));
     }
 
     #[test]

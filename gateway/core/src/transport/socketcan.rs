@@ -1,5 +1,5 @@
 //! SocketCAN through `socketcan::tokio`: one raw socket with the [`BusMap`]'s receive
-//! filters, the error filter, kernel receive timestamps (`SO_TIMESTAMPNS`), and a netlink
+//! filters, the error filter, `CAN_RAW_RECV_OWN_MSGS` off (our own frames never come back), kernel receive timestamps (`SO_TIMESTAMPNS`), and a netlink
 //! watcher thread that reports controller state changes (vcan reports none; a real `can0`
 //! does, also when a bus-off happens while no error frame gets through).
 //!
@@ -52,6 +52,13 @@ impl SocketCanPort {
         socket.set_filters(&filters).map_err(|e| can_err(name, e))?;
         socket
             .set_error_filter(filter::ERROR_FILTER_MASK)
+            .map_err(|e| can_err(name, e))?;
+        // Never hand this socket its own frames (the kernel default, set explicitly; loopback
+        // to other sockets stays on, so candump and a bench plant on the host see them). A
+        // frame with our source address on a command PGN that arrives is then always another
+        // node's, which the core trips on (`foreign_commander`, issue 13 finding 11).
+        socket
+            .set_recv_own_msgs(false)
             .map_err(|e| can_err(name, e))?;
         socket
             .set_recv_timestamp(true)
