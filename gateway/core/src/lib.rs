@@ -46,6 +46,7 @@ pub mod fault;
 pub mod link;
 pub mod logging;
 pub mod outputs;
+pub mod persist;
 pub mod record;
 pub mod reference;
 pub mod replay;

@@ -34,6 +34,10 @@ pub use safety::{ResetConfig, ResponseCheckConfig, SafetyConfig};
 
 use crate::error::ConfigError;
 
+/// File name of the safety state file in the log directory when `safety.state_file` is not
+/// set.
+pub const STATE_FILE_NAME: &str = "safety-state.json";
+
 /// The configuration embedded in the binary for `gateway demo` (and its include).
 pub const EMBEDDED_DEMO: &str = include_str!("../../../../configs/demo.toml");
 /// The machine file `configs/demo.toml` includes.
@@ -272,6 +276,16 @@ impl GatewayConfig {
         }
     }
 
+    /// The safety state file: `safety.state_file` resolved against the config file's
+    /// directory, or `<logging.dir>/safety-state.json` when it is not set.
+    #[must_use]
+    pub fn state_file_path(&self) -> PathBuf {
+        match &self.safety.state_file {
+            Some(f) => self.resolve_path(f),
+            None => self.resolve_path(&self.logging.dir).join(STATE_FILE_NAME),
+        }
+    }
+
     /// Control period in ns.
     #[must_use]
     pub fn period_ns(&self) -> u64 {
@@ -314,6 +328,13 @@ impl GatewayConfig {
     }
 
     fn validate_cross(&self) -> Result<(), ConfigError> {
+        if self.safety.state_file.is_none() && self.logging.dir.trim().is_empty() {
+            return Err(ConfigError::field(
+                "safety.state_file",
+                "(not set)",
+                "must be set when logging.dir is empty (its default is <logging.dir>/safety-state.json)",
+            ));
+        }
         // A single-turn encoder's first reading is folded into ±180°: wider limits need turns
         // the encoder keeps across a restart.
         let range = self.bus.swing_encoder.absolute_range_deg();

@@ -109,6 +109,12 @@ pub struct SafetyConfig {
     pub tsc1_release_frames: u32,
     /// Reset-to-start.
     pub reset: ResetConfig,
+    /// Where the latched faults and the run status (running / ended cleanly) are persisted,
+    /// so a restart after a crash or with faults latched comes up `Faulted`
+    /// ([`crate::persist`]). Relative to the config file's directory, or absolute; default
+    /// `<logging.dir>/safety-state.json`. The directory must be writable by the gateway.
+    #[serde(default)]
+    pub state_file: Option<String>,
 }
 
 impl SafetyConfig {
@@ -238,6 +244,23 @@ impl SafetyConfig {
             1,
             100,
         )?;
+        if let Some(f) = &self.state_file {
+            if f.trim().is_empty() {
+                return Err(ConfigError::field(
+                    "safety.state_file",
+                    "\"\"",
+                    "must name a file (or leave it out for <logging.dir>/safety-state.json)",
+                ));
+            }
+            if f.ends_with('/') || f.ends_with("/.") || f.ends_with("/..") || f == "." || f == ".."
+            {
+                return Err(ConfigError::field(
+                    "safety.state_file",
+                    format!("{f:?}"),
+                    "names a directory, not a file",
+                ));
+            }
+        }
         let r = &self.reset;
         for i in 0..3 {
             in_range(

@@ -28,6 +28,8 @@
 //! only an operator reset leaves `Faulted`, into `ResetToStart`, which ends in `Idle` at the
 //! start pose with every check passing. Never back into `Run` or `Collect` by itself.
 //! `Stopped`: the operator's stop (outputs safe, no fault; moving again needs a request).
+//! Faults restored from the previous run ([`GatewayOptions::restored_faults`]) start the core
+//! in `Faulted` with them latched (logged as trips, value and limit null, at the first tick).
 //!
 //! No allocation after [`Gateway::new`] (tests/alloc_free.rs).
 
@@ -76,6 +78,10 @@ pub struct GatewayOptions {
     /// The PID baseline that tracks collect mode's closed-loop references; `None` runs the
     /// open-loop phases only.
     pub collect_pid: Option<Box<dyn ControlStep>>,
+    /// Faults latched when the previous run ended, or `unclean_shutdown` / `state_file`
+    /// ([`crate::persist::restore`]): non-empty, the core starts `Faulted` with them latched,
+    /// and only an operator reset (→ reset-to-start) clears them.
+    pub restored_faults: crate::safety::FaultSet,
 }
 
 impl core::fmt::Debug for GatewayOptions {
@@ -84,6 +90,7 @@ impl core::fmt::Debug for GatewayOptions {
             .field("link_key", &self.link_key)
             .field("link_session", &self.link_session)
             .field("collect_pid", &self.collect_pid.is_some())
+            .field("restored_faults", &self.restored_faults)
             .finish()
     }
 }
@@ -94,6 +101,7 @@ impl Default for GatewayOptions {
             link_key: None,
             link_session: drivers::link::SessionId::from_bytes([1; 16]),
             collect_pid: None,
+            restored_faults: crate::safety::FaultSet::EMPTY,
         }
     }
 }
@@ -219,6 +227,8 @@ pub struct Gateway {
     link_timed_out: bool,
 
     learn_pending: bool,
+    /// Faults restored at construction, logged at the first tick.
+    restored: crate::safety::FaultSet,
     counters: Counters,
 }
 
@@ -289,6 +299,17 @@ impl Gateway {
         };
         let estimator = Estimator::new(&cfg.sensors, &cfg.machine, &cfg.safety, &cfg.bus);
         let nan3 = [f64::NAN; 3];
+        // Faults of the previous run (or its unclean end): latched from the start, so the
+        // core comes up `Faulted` and only an operator reset clears them.
+        let mut latch = Latch::default();
+        for f in opts.restored_faults.iter() {
+            latch.trip(0, Trip::new(f, f64::NAN, f64::NAN));
+        }
+        let mode = if opts.restored_faults.is_empty() {
+            Mode::Idle
+        } else {
+            Mode::Faulted
+        };
         Ok(Self {
             busmap,
             clock,
@@ -305,7 +326,7 @@ impl Gateway {
             estimator,
             history: History::new(history_len),
             supervisor: Supervisor::new(cfg),
-            latch: Latch::default(),
+            latch,
             filter: OutputFilter::new(&cfg.safety, period_ns as f64 * 1e-9),
             law,
             law_out: ControlOutput::default(),
@@ -313,7 +334,7 @@ impl Gateway {
             r_y: vec![0.0; 3 * horizon],
             r_yd: vec![0.0; 3 * horizon],
             collector: Collector::new(cfg, opts.collect_pid),
-            mode: Mode::Idle,
+            mode,
             origin: Origin::Local,
             pending_mode: None,
             pending_goal: None,
@@ -348,7 +369,11 @@ impl Gateway {
             next_telemetry_ns: 0,
             link_timed_out: false,
             learn_pending: false,
-            counters: Counters::default(),
+            restored: opts.restored_faults,
+            counters: Counters {
+                trips: u64::from(opts.restored_faults.bits().count_ones()),
+                ..Counters::default()
+            },
         })
     }
 

@@ -389,6 +389,20 @@ impl Gateway {
             self.after_send();
         }
         self.counters.ticks += 1;
+        if !self.restored.is_empty() {
+            for f in self.restored.iter() {
+                self.record_safety(
+                    out,
+                    now_ns,
+                    SafetyEvent::Tripped {
+                        fault: f,
+                        value: f64::NAN,
+                        limit: f64::NAN,
+                    },
+                );
+            }
+            self.restored = crate::safety::FaultSet::EMPTY;
+        }
         if let Some(t) = self.supervisor.tick_started(now_ns) {
             self.trip(now_ns, t, out);
         }

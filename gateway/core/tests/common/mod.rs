@@ -45,6 +45,7 @@ pub fn options(cfg: &GatewayConfig, with_key: bool) -> GatewayOptions {
         link_key: with_key.then(key),
         link_session: drivers::link::SessionId::from_bytes([0xC0; 16]),
         collect_pid: Some(Box::new(ControlLaw::pid(cfg).unwrap())),
+        restored_faults: gateway_core::safety::FaultSet::EMPTY,
     }
 }
 
