@@ -25,7 +25,10 @@ use gateway_core::core::{Counters, Gateway, GatewayOptions};
 use gateway_core::link::LinkEndpoint;
 use gateway_core::logging::{self, LogOptions, LogSummary, LogWriter};
 use gateway_core::outputs::Outputs;
+use gateway_core::persist::{self, StatePersister};
+use gateway_core::record::Mode;
 use gateway_core::rt::{self, RtIo, RtStats};
+use gateway_core::safety::FaultSet;
 use gateway_core::transport::{CanPort, Transport, TransportCounters, channel};
 
 /// `gateway run` options beyond the config file.
@@ -37,8 +40,12 @@ pub struct RunOptions {
     pub lock_memory: bool,
     /// Stop after this long (default: at SIGINT/SIGTERM).
     pub duration: Option<Duration>,
-    /// Start `[task] file` at once (goal + run request), as the config says.
+    /// Start `[task] file` at once (goal + run request), as the config says: only when the
+    /// previous run ended cleanly with nothing latched (see [`run`]).
     pub start_task: bool,
+    /// Request an operator reset at start (`gateway run --reset`): clears the faults restored
+    /// from the state file through reset-to-start, like `gateway remote … mode reset`.
+    pub reset: bool,
 }
 
 /// What a `run` did.
@@ -56,6 +63,16 @@ pub struct RunReport {
     pub log: Option<LogSummary>,
     /// Why the loop ended.
     pub exit: rt::Exit,
+    /// Faults restored from the state file at start.
+    pub restored: FaultSet,
+    /// Why the state file could not be used (then `restored` is `state_file`).
+    pub state_error: Option<String>,
+    /// `[task] file` was started.
+    pub task_started: bool,
+    /// The core's mode at exit.
+    pub mode: Mode,
+    /// Faults latched at exit (what the state file now holds, with status `clean`).
+    pub faults: FaultSet,
 }
 
 /// The counters summary printed at exit, one `name value` per line.
@@ -136,6 +153,21 @@ pub fn run(
     } else {
         None
     };
+    // The previous run's latched faults and whether it ended cleanly (issue 13, finding 4).
+    let state_path = cfg.state_file_path();
+    let restored = persist::restore(&state_path);
+    let state_error = restored.error.as_ref().map(ToString::to_string);
+    if let Some(e) = &state_error {
+        tracing::error!(
+            "{e}: coming up faulted (state_file); check the file, then reset (`gateway run --reset` or `gateway remote … mode reset`)"
+        );
+    } else if !restored.faults.is_empty() {
+        tracing::warn!(
+            faults = ?gateway_core::fault::fault_names(restored.faults.bits()),
+            file = %state_path.display(),
+            "restored from the previous run: coming up faulted; an operator reset clears them"
+        );
+    }
     let clock = Clock::monotonic();
     let session = gateway_core::link::random_session()?;
     let mut gw = Gateway::new(
@@ -145,18 +177,30 @@ pub fn run(
         GatewayOptions {
             link_key: key,
             link_session: session,
+            restored_faults: restored.faults,
             ..GatewayOptions::default()
         },
     )?;
+    // `[task] file` starts by itself only after a clean exit with nothing latched (or on a
+    // first start): after a crash or with faults restored, the operator resets and asks for
+    // the run (`gateway remote … task` + `mode run`, or a restart once the exit was clean).
+    let mut task_started = false;
     if opts.start_task
         && let Some(file) = &cfg.task.file
     {
-        {
-            let task = gateway_core::task::TaskFile::load(&cfg.resolve_path(file))?;
+        let task = gateway_core::task::TaskFile::load(&cfg.resolve_path(file))?;
+        if restored.task_may_start() {
             tracing::info!(task = %task.name, waypoints = task.waypoint_names.len(), "task from [task] file: starting it");
             gw.set_goal(0, task.goal);
             gw.request_mode(0, ModeRequest::Run);
+            task_started = true;
+        } else {
+            tracing::warn!(task = %task.name, "task from [task] file NOT started: the previous run ended with faults latched or uncleanly; reset, then request the run");
         }
+    }
+    if opts.reset {
+        tracing::info!("operator reset requested at start (--reset)");
+        gw.request_mode(0, ModeRequest::Reset);
     }
     let writer = if cfg.logging.enabled {
         let dir = cfg.resolve_path(&cfg.logging.dir);
@@ -212,7 +256,13 @@ pub fn run(
                     gateway_core::clock::set_realtime_priority(p).map_err(|m| GatewayError::Io(std::io::Error::other(m)))?;
                     tracing::info!(priority = p, "loop thread at SCHED_FIFO");
                 }
-                let mut io = RtIo { transport, link, log: sink };
+                // Marked `running` (synchronously) only now that the transports are open: a
+                // start-up failure before this leaves the previous state as it was.
+                let state = StatePersister::start(&state_path, gw.faults())?;
+                if state.failed() {
+                    tracing::error!(file = %state_path.display(), "the safety state file cannot be written: coming up faulted (state_file)");
+                }
+                let mut io = RtIo { transport, link, log: sink, state: Some(state) };
                 let mut out = Outputs::new(4096);
                 let mut stats = RtStats::default();
                 let signal = rt::shutdown_signal()?;
@@ -227,6 +277,10 @@ pub fn run(
                 };
                 tracing::info!(transport = ?cfg2.transport.kind, interface = %cfg2.transport.interface, "gateway running");
                 let exit = rt::run(&mut gw, cfg2.period_ns(), &mut io, &mut out, &mut stats, shutdown).await?;
+                // An orderly exit (the safe state is out): `clean`, with what is latched now.
+                if let Some(state) = io.state.take() {
+                    state.finish(gw.faults(), true).map_err(|e| GatewayError::Io(std::io::Error::other(e.to_string())))?;
+                }
                 stop2.store(true, std::sync::atomic::Ordering::Relaxed);
                 if let Some(h) = peer {
                     let _ = h.join();
@@ -262,6 +316,11 @@ pub fn run(
         link,
         log,
         exit,
+        restored: restored.faults,
+        state_error,
+        task_started,
+        mode: gw.mode(),
+        faults: gw.faults(),
     })
 }
 

@@ -61,6 +61,10 @@ enum Cmd {
         /// Stop after this many seconds.
         #[arg(long, value_name = "S")]
         duration_s: Option<f64>,
+        /// Operator reset at start: clear the faults restored from `[safety] state_file`
+        /// (a crash, or faults latched at the last exit) through reset-to-start.
+        #[arg(long)]
+        reset: bool,
     },
     /// The embedded default: the simulated excavator in-process, the scrap-handling task;
     /// writes an MCAP log and a PNG plot, prints a summary.
@@ -205,6 +209,7 @@ fn run(cli: Cli) -> Result<()> {
             rt_priority,
             lock_memory,
             duration_s,
+            reset,
         } => {
             let cfg = load(&config)?;
             let law = gateway_core::control::ControlLaw::from_config(&cfg)?;
@@ -213,6 +218,7 @@ fn run(cli: Cli) -> Result<()> {
                 lock_memory,
                 duration: duration_s.map(std::time::Duration::from_secs_f64),
                 start_task: true,
+                reset,
             };
             let report = commands::run(&cfg, law, &opts)?;
             println!(

@@ -34,7 +34,9 @@ use crate::error::GatewayError;
 use crate::link::LinkEndpoint;
 use crate::logging::LogSink;
 use crate::outputs::Outputs;
+use crate::persist::StatePersister;
 use crate::record::{CanRecord, Record};
+use crate::safety::FaultSet;
 use crate::transport::{BusCondition, RxEvent, Transport};
 
 /// Bins of a [`Histogram`]: 1 µs each up to 50 ms.
@@ -309,6 +311,47 @@ pub struct RtIo {
     pub link: Option<LinkEndpoint>,
     /// The MCAP log queue, if logging.
     pub log: Option<LogSink>,
+    /// The safety state file's writer ([`crate::persist`]), if persisting: every change of
+    /// the core's latched faults is handed to it; a failed write trips `state_file`.
+    pub state: Option<StatePersister>,
+}
+
+/// What the loop last handed to the state persister.
+#[derive(Debug)]
+struct StateSync {
+    persisted: FaultSet,
+    failure_reported: bool,
+}
+
+/// Hands a changed latched set to the persister (no disk access here), and trips
+/// `state_file` in the core once when a write has failed.
+fn sync_state(
+    gw: &mut Gateway,
+    io: &mut RtIo,
+    out: &mut Outputs,
+    stats: &mut RtStats,
+    s: &mut StateSync,
+) {
+    let Some(p) = io.state.as_ref() else {
+        return;
+    };
+    if p.failed() {
+        if !s.failure_reported {
+            s.failure_reported = true;
+            let now_ns = gw.clock().now_ns();
+            gw.state_file_failed(now_ns, out);
+            drain(out, io, stats);
+        }
+    } else {
+        s.failure_reported = false;
+    }
+    let f = gw.faults();
+    if f != s.persisted {
+        s.persisted = f;
+        if let Some(p) = io.state.as_ref() {
+            p.update(f);
+        }
+    }
 }
 
 /// Why [`run`] returned.
@@ -449,6 +492,10 @@ pub async fn run(
     let unix_at_zero = gw.clock().unix_ns(0);
     let mut ticker = Ticker::new(period_ns).map_err(|e| crate::error::context("timerfd", e))?;
     let mut rx = RxState::default();
+    let mut state = StateSync {
+        persisted: gw.faults(),
+        failure_reported: false,
+    };
     tokio::pin!(shutdown);
 
     let exit = 'outer: loop {
@@ -532,8 +579,12 @@ pub async fn run(
                 drain(out, io, stats);
             }
         }
+        sync_state(gw, io, out, stats, &mut state);
     };
     stats.shutdown_frames = send_safe_state(gw, io).await;
+    // What the core latched up to the end (the shell finishes the file: `clean` on an orderly
+    // exit).
+    sync_state(gw, io, out, stats, &mut state);
     if let Some(log) = &io.log {
         stats.log_dropped = stats.log_dropped.max(log.dropped());
     }

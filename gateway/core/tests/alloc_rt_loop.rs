@@ -60,6 +60,7 @@ fn two_seconds_of_the_running_loop_allocate_nothing() {
             transport: Transport::from_port(CanPort::Channel(port), "sim0"),
             link: None,
             log: Some(writer.sink()),
+            state: None,
         };
         let mut out = Outputs::new(4096);
         let mut stats = RtStats::default();

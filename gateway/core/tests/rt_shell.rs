@@ -105,6 +105,7 @@ fn shell_ticks_at_50_hz_serves_the_link_and_leaves_the_safe_state() {
             transport: Transport::from_port(CanPort::Channel(port), "sim0"),
             link: Some(LinkEndpoint::from_std(gw_sock, Some(station_addr)).unwrap()),
             log: None,
+            state: None,
         };
         let mut out = Outputs::new(4096);
         let mut stats = RtStats::default();

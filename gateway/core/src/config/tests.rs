@@ -221,3 +221,46 @@ fn swing_limits_beyond_half_a_turn_need_a_multi_turn_encoder() {
     );
     parse(&wide.replacen(single, "turns = \"multi\"", 1)).unwrap();
 }
+
+// Issue 13, finding 4: the safety state file's path.
+#[test]
+fn state_file_defaults_to_the_log_directory_and_is_validated() {
+    let c = parse(&machine_text()).unwrap();
+    assert_eq!(c.safety.state_file, None);
+    assert_eq!(
+        c.state_file_path(),
+        Path::new("/var/log/excavator-nmpc").join(STATE_FILE_NAME)
+    );
+    let set = |v: &str| {
+        machine_text().replacen(
+            "tsc1_release_frames = 3",
+            &format!("tsc1_release_frames = 3\nstate_file = {v}"),
+            1,
+        )
+    };
+    let c = parse(&set("\"state/safety.json\"")).unwrap();
+    assert_eq!(c.state_file_path(), configs().join("state/safety.json"));
+    for bad in ["\"\"", "\"  \"", "\"/var/lib/x/\"", "\"..\""] {
+        let e = parse(&set(bad)).unwrap_err().to_string();
+        assert!(e.contains("safety.state_file"), "{bad}: {e}");
+    }
+    let e = parse(&machine_text().replacen(
+        "enabled = true\ndir = \"/var/log/excavator-nmpc\"",
+        "enabled = false\ndir = \"\"",
+        1,
+    ))
+    .map(|_| ())
+    .unwrap_err()
+    .to_string();
+    assert!(e.contains("safety.state_file"), "{e}");
+    // Every shipped config resolves one.
+    for f in [
+        "excavator-22t.toml",
+        "demo.toml",
+        "bench-vcan.toml",
+        "collect.toml",
+    ] {
+        let c = GatewayConfig::load(&configs().join(f)).unwrap_or_else(|e| panic!("{f}: {e}"));
+        assert!(c.state_file_path().ends_with(STATE_FILE_NAME), "{f}");
+    }
+}

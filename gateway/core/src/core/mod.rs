@@ -229,6 +229,8 @@ pub struct Gateway {
     learn_pending: bool,
     /// Faults restored at construction, logged at the first tick.
     restored: crate::safety::FaultSet,
+    /// The pending mode request was made before the first tick.
+    startup_request: bool,
     counters: Counters,
 }
 
@@ -370,6 +372,7 @@ impl Gateway {
             link_timed_out: false,
             learn_pending: false,
             restored: opts.restored_faults,
+            startup_request: false,
             counters: Counters {
                 trips: u64::from(opts.restored_faults.bits().count_ones()),
                 ..Counters::default()
@@ -652,7 +655,10 @@ impl Gateway {
                 }));
                 match r.msg {
                     LinkMessage::Goal(g) => self.goal(now_ns, g),
-                    LinkMessage::Mode(m) => self.pending_mode = Some((m, Origin::Link, now_ns)),
+                    LinkMessage::Mode(m) => {
+                        self.pending_mode = Some((m, Origin::Link, now_ns));
+                        self.startup_request = false;
+                    }
                     LinkMessage::Heartbeat { .. } | LinkMessage::Telemetry(_) => {}
                 }
             }
@@ -673,8 +679,19 @@ impl Gateway {
     /// A mode request from the local operator (CLI, task file). Applied at the next tick; a
     /// run or collect request made before every device has been heard from (start-up) waits
     /// for them up to [`REQUEST_WAIT_NS`], then is refused.
+    ///
+    /// A reset requested before the first tick (`gateway run --reset`: the operator at the
+    /// machine clearing faults restored from the previous run) waits for the devices the same
+    /// way; later, a reset that something blocks is rejected at once.
     pub fn request_mode(&mut self, now_ns: u64, request: ModeRequest) {
         self.pending_mode = Some((request, Origin::Local, now_ns));
+        self.startup_request = self.counters.ticks == 0;
+    }
+
+    /// The shell could not persist the latched faults (`safety.state_file`): a restart would
+    /// lose them, so this trips [`Fault::StateFile`].
+    pub fn state_file_failed(&mut self, now_ns: u64, out: &mut Outputs) {
+        self.trip(now_ns, Trip::new(Fault::StateFile, 1.0, 0.0), out);
     }
 
     /// A goal from the local operator. In `Run` it replaces the current goal at the next tick;

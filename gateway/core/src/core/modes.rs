@@ -66,8 +66,17 @@ impl Gateway {
         let moving_ok = self.motion_allowed(now_ns);
         match (req, self.mode) {
             (ModeRequest::Reset, _) => {
+                let blocker = self.reset_blocker(now_ns);
+                if blocker.is_some()
+                    && self.startup_request
+                    && now_ns.saturating_sub(t_req) < REQUEST_WAIT_NS
+                {
+                    // Requested before the first tick: wait for the devices.
+                    self.pending_mode = Some((req, origin, t_req));
+                    return;
+                }
                 self.record_safety(out, now_ns, SafetyEvent::ResetRequested);
-                if let Some(blocking) = self.reset_blocker(now_ns) {
+                if let Some(blocking) = blocker {
                     self.record_safety(out, now_ns, SafetyEvent::ResetRejected { blocking });
                     return;
                 }
