@@ -67,6 +67,9 @@ pub struct RunReport {
     pub restored: FaultSet,
     /// Why the state file could not be used (then `restored` is `state_file`).
     pub state_error: Option<String>,
+    /// A write of the state file failed during the run or at exit (`gateway run` then exits
+    /// non-zero: the next start may not know what was latched).
+    pub state_write_error: Option<String>,
     /// `[task] file` was started.
     pub task_started: bool,
     /// The core's mode at exit.
@@ -118,6 +121,25 @@ pub fn counters_table(r: &RunReport) -> String {
         ),
     );
     row("log_dropped", st.log_dropped.to_string());
+    let names = |f: FaultSet| {
+        let n = gateway_core::fault::fault_names(f.bits());
+        if n.is_empty() {
+            "-".to_string()
+        } else {
+            n.join(",")
+        }
+    };
+    row("faults_restored", names(r.restored));
+    row(
+        "faults_at_exit",
+        format!("{} ({:?})", names(r.faults), r.mode),
+    );
+    if let Some(e) = &r.state_error {
+        row("state_file_error_at_start", e.clone());
+    }
+    if let Some(e) = &r.state_write_error {
+        row("state_file_write_error", e.clone());
+    }
     row("safe_state_frames_at_exit", st.shutdown_frames.to_string());
     if let Some(l) = &r.log {
         row("log_file", l.path.display().to_string());
@@ -232,7 +254,7 @@ pub fn run(
     let stop2 = stop.clone();
     let loop_thread = std::thread::Builder::new()
         .name("gw-loop".into())
-        .spawn(move || -> Result<(Gateway, RtStats, TransportCounters, Option<gateway_core::link::EndpointCounters>, rt::Exit), GatewayError> {
+        .spawn(move || -> Result<(Gateway, RtStats, TransportCounters, Option<gateway_core::link::EndpointCounters>, rt::Exit, Option<String>), GatewayError> {
             let runtime = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
             runtime.block_on(async move {
                 let mut gw = gw;
@@ -278,22 +300,29 @@ pub fn run(
                 tracing::info!(transport = ?cfg2.transport.kind, interface = %cfg2.transport.interface, "gateway running");
                 let exit = rt::run(&mut gw, cfg2.period_ns(), &mut io, &mut out, &mut stats, shutdown).await?;
                 // An orderly exit (the safe state is out): `clean`, with what is latched now.
+                let mut state_write_error = None;
                 if let Some(state) = io.state.take() {
-                    state.finish(gw.faults(), true).map_err(|e| GatewayError::Io(std::io::Error::other(e.to_string())))?;
+                    let failed_before = state.failed();
+                    if let Err(e) = state.finish(gw.faults(), true) {
+                        tracing::error!("{e}: the next start will not know what was latched");
+                        state_write_error = Some(e.to_string());
+                    } else if failed_before {
+                        state_write_error = Some(format!("safety state file {}: a write failed during the run", state_path.display()));
+                    }
                 }
                 stop2.store(true, std::sync::atomic::Ordering::Relaxed);
                 if let Some(h) = peer {
                     let _ = h.join();
                 }
                 let link_counters = io.link.as_ref().map(LinkEndpoint::counters);
-                Ok((gw, stats, io.transport.counters(), link_counters, exit))
+                Ok((gw, stats, io.transport.counters(), link_counters, exit, state_write_error))
             })
         })?;
     let joined = loop_thread
         .join()
         .map_err(|_| GatewayError::Io(std::io::Error::other("the loop thread panicked")))?;
     stop.store(true, std::sync::atomic::Ordering::Relaxed);
-    let (gw, stats, transport, link, exit) = match joined {
+    let (gw, stats, transport, link, exit, state_write_error) = match joined {
         Ok(v) => v,
         Err(e) => {
             if let Some(w) = writer {
@@ -318,6 +347,7 @@ pub fn run(
         exit,
         restored: restored.faults,
         state_error,
+        state_write_error,
         task_started,
         mode: gw.mode(),
         faults: gw.faults(),

@@ -226,6 +226,9 @@ fn run(cli: Cli) -> Result<()> {
                 report.exit,
                 commands::counters_table(&report)
             );
+            if let Some(e) = &report.state_write_error {
+                anyhow::bail!("{e}");
+            }
         }
         Cmd::Demo { json, config, out } => {
             let cfg = match &config {

@@ -155,3 +155,21 @@ fn an_operator_reset_clears_it_persistently_and_then_the_task_file_runs_again() 
     assert_eq!(state(&c).status, RunStatus::Clean);
     let _ = std::fs::remove_dir_all(&d);
 }
+
+#[test]
+fn a_state_file_that_cannot_be_written_trips_and_is_reported() {
+    let d = workdir("unwritable");
+    let c = cfg(&d);
+    // No state file (a first start) but its temporary file's name taken by a directory: every
+    // write fails while the read succeeds.
+    let mut tmp = c.state_file_path().into_os_string();
+    tmp.push(".tmp");
+    std::fs::create_dir_all(&tmp).unwrap();
+    let r = run(&c, 1.0, false);
+    assert!(r.restored.is_empty());
+    assert_eq!(r.mode, Mode::Faulted);
+    assert!(r.faults.contains(Fault::StateFile), "{:?}", r.faults);
+    let e = r.state_write_error.expect("reported");
+    assert!(e.contains("state.json"), "{e}");
+    let _ = std::fs::remove_dir_all(&d);
+}
