@@ -19,6 +19,7 @@
 //! | remote-link loss | heartbeat age | `safety.link_timeout_ms` |
 //! | forged / replayed datagrams | rejects in a window | `safety.link_rejects_to_trip`, `link_reject_window_ms` |
 //! | bus-off | transport event | – |
+//! | latched faults survive a restart | the latched set and the run status in the state file ([`crate::persist`], written atomically with `fsync` on every change); at start a run that did not end cleanly restores `unclean_shutdown`, an unreadable or corrupt file `state_file`, and the core comes up `Faulted` with them (`GatewayOptions::restored_faults`); a failed write trips `state_file`; `[task] file` starts only after a clean exit with nothing latched (tests: `tests/restart.rs`, `gateway/tests/restart.rs`) | `safety.state_file` |
 //! | no second node commanding in our name | any frame on a command PGN (valve command, TSC1, payload) with our source address trips `foreign_commander` (the kernel filter passes them; the socket never receives its own frames) | `bus.gateway_address` |
 //! | output saturation and rate limit | [`OutputFilter`] | `safety.u_max`, `u_rate_max_per_s` |
 //!
@@ -26,7 +27,8 @@
 //! (every section Block with zero flow, TSC1 released with override off
 //! `safety.tsc1_release_frames` times, then no TSC1). Nothing clears a latched fault except an
 //! operator reset, and a reset only starts reset-to-start ([`reset`]); motion under the
-//! controller needs a further run request.
+//! controller needs a further run request. Not even a restart clears one: the shell persists
+//! the latched set and restores it at start ([`crate::persist`]).
 #![allow(
     clippy::neg_cmp_op_on_partial_ord,
     reason = "`!(x <= limit)` is the NaN-safe form: NaN fails the check"
