@@ -234,7 +234,17 @@ pub fn run(
             queue_records: cfg.logging.queue_records as usize,
             bus_names: vec![cfg.transport.interface.clone()],
             unix_offset_ns: clock.unix_ns(0),
-            metadata: logging::start_metadata(cfg, "run"),
+            metadata: {
+                let mut m = logging::start_metadata(cfg, "run");
+                // What the core started with, so `gateway replay` starts the same way.
+                if let Some((_, run)) = m.iter_mut().find(|(n, _)| n == "run") {
+                    run.insert(
+                        "restored_faults".into(),
+                        gateway_core::fault::fault_names(restored.faults.bits()).join(","),
+                    );
+                }
+                m
+            },
         })?;
         tracing::info!(path = %w.path().display(), "MCAP log");
         Some(w)

@@ -173,3 +173,22 @@ fn a_state_file_that_cannot_be_written_trips_and_is_reported() {
     assert!(e.contains("state.json"), "{e}");
     let _ = std::fs::remove_dir_all(&d);
 }
+
+#[test]
+fn replay_of_a_restarted_run_starts_from_the_restored_faults() {
+    let d = workdir("replay");
+    let mut c = cfg(&d);
+    c.logging.enabled = true;
+    c.logging.dir = d.join("logs").display().to_string();
+    write_state(&c, RunStatus::Running, set(&[Fault::Workspace]));
+    let r = run(&c, 1.0, false);
+    assert_eq!(r.mode, Mode::Faulted);
+    let log = r.log.expect("log").path;
+    let law = ControlLaw::Pid(ControlLaw::pid(&c).unwrap());
+    let rep = gateway_core::replay::replay(&log, &c, law).unwrap();
+    assert!(rep.ticks_replayed > 10);
+    assert_eq!(rep.recorded_faults, r.faults.bits());
+    assert_eq!(rep.replayed_faults, rep.recorded_faults);
+    assert_eq!(rep.mode_mismatch_ticks, 0);
+    let _ = std::fs::remove_dir_all(&d);
+}

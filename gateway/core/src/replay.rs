@@ -92,11 +92,26 @@ pub fn replay(
     let mut cfg = cfg.clone();
     cfg.link.enabled = false;
     let time = SimTime::new();
+    let mut r = LogReader::open(path)?;
+    // Faults the recorded run restored from its state file (`gateway run`): the replay
+    // starts from the same latched set.
+    let mut restored_faults = crate::safety::FaultSet::EMPTY;
+    if let Some(names) = r
+        .metadata_named("run")
+        .and_then(|m| m.get("restored_faults"))
+    {
+        for f in names.split(',').filter_map(crate::fault::Fault::from_name) {
+            restored_faults.insert(f);
+        }
+    }
     let mut gw = Gateway::new(
         &cfg,
         law,
         Clock::replay(time.clone()),
-        GatewayOptions::default(),
+        GatewayOptions {
+            restored_faults,
+            ..GatewayOptions::default()
+        },
     )?;
     let mut seen_goals = std::collections::BTreeSet::new();
     seen_goals.insert(0u32);
@@ -117,7 +132,6 @@ pub fn replay(
     };
     let mut replayed: Option<(u64, CommandRecord, Mode)> = None;
     let mut recorded_mode = Mode::Idle;
-    let mut r = LogReader::open(path)?;
     while let Some(m) = r.next_message() {
         let m = match m {
             Ok(m) => m,
