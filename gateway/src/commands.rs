@@ -152,6 +152,17 @@ pub fn counters_table(r: &RunReport) -> String {
     s
 }
 
+/// What the loop thread hands back: the core, the shell's stats, the transport's and the
+/// link's counters, why it stopped, and a failed state-file write.
+type LoopResult = (
+    Gateway,
+    RtStats,
+    TransportCounters,
+    Option<gateway_core::link::EndpointCounters>,
+    rt::Exit,
+    Option<String>,
+);
+
 /// `gateway run`: the real-time gateway until SIGINT/SIGTERM (or `opts.duration`). The loop
 /// runs on a thread of its own (the one that gets the real-time priority); the MCAP writer and
 /// the netlink watcher stay at normal priority.
@@ -264,7 +275,7 @@ pub fn run(
     let stop2 = stop.clone();
     let loop_thread = std::thread::Builder::new()
         .name("gw-loop".into())
-        .spawn(move || -> Result<(Gateway, RtStats, TransportCounters, Option<gateway_core::link::EndpointCounters>, rt::Exit, Option<String>), GatewayError> {
+        .spawn(move || -> Result<LoopResult, GatewayError> {
             let runtime = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
             runtime.block_on(async move {
                 let mut gw = gw;
