@@ -301,7 +301,7 @@ pub fn run(
                 }
                 // Marked `running` (synchronously) only now that the transports are open: a
                 // start-up failure before this leaves the previous state as it was.
-                let state = StatePersister::start(&state_path, gw.faults())?;
+                let state = StatePersister::start(&state_path, gw.persistent_faults())?;
                 if state.failed() {
                     tracing::error!(file = %state_path.display(), "the safety state file cannot be written: coming up faulted (state_file)");
                 }
@@ -324,7 +324,7 @@ pub fn run(
                 let mut state_write_error = None;
                 if let Some(state) = io.state.take() {
                     let failed_before = state.failed();
-                    if let Err(e) = state.finish(gw.faults(), true) {
+                    if let Err(e) = state.finish(gw.persistent_faults(), true) {
                         tracing::error!("{e}: the next start will not know what was latched");
                         state_write_error = Some(e.to_string());
                     } else if failed_before {

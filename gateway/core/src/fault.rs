@@ -199,6 +199,12 @@ impl FaultSet {
         self.0 |= f.bit();
     }
 
+    /// The faults in either set.
+    #[must_use]
+    pub const fn union(self, other: Self) -> Self {
+        Self(self.0 | other.0)
+    }
+
     /// Removes everything.
     pub fn clear(&mut self) {
         self.0 = 0;

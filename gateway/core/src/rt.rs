@@ -323,7 +323,7 @@ struct StateSync {
     failure_reported: bool,
 }
 
-/// Hands a changed latched set to the persister (no disk access here), and trips
+/// Hands a changed latched set ([`Gateway::persistent_faults`]) to the persister (no disk access here), and trips
 /// `state_file` in the core once when a write has failed.
 fn sync_state(
     gw: &mut Gateway,
@@ -345,7 +345,7 @@ fn sync_state(
     } else {
         s.failure_reported = false;
     }
-    let f = gw.faults();
+    let f = gw.persistent_faults();
     if f != s.persisted {
         s.persisted = f;
         if let Some(p) = io.state.as_ref() {
@@ -493,7 +493,7 @@ pub async fn run(
     let mut ticker = Ticker::new(period_ns).map_err(|e| crate::error::context("timerfd", e))?;
     let mut rx = RxState::default();
     let mut state = StateSync {
-        persisted: gw.faults(),
+        persisted: gw.persistent_faults(),
         failure_reported: false,
     };
     tokio::pin!(shutdown);

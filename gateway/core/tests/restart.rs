@@ -89,3 +89,22 @@ fn nothing_restored_comes_up_idle() {
     sim.run_for(1.0, &mut |_| {});
     assert_eq!(sim.gateway().mode(), Mode::Idle);
 }
+
+#[test]
+fn faults_cleared_by_a_reset_stay_owed_until_reset_to_start_completes() {
+    let faults = restored(&[Fault::BusOff]);
+    let mut sim = sim_restored(faults);
+    sim.run_for(1.0, &mut |_| {});
+    assert_eq!(sim.gateway().persistent_faults(), faults);
+    // Move away from the start pose first (reset-to-start then has work to do): not possible
+    // while faulted, so check right after the reset is applied.
+    let t = sim.now_ns();
+    sim.gateway_mut().request_mode(t, ModeRequest::Reset);
+    sim.run_for(0.02, &mut |_| {});
+    assert_eq!(sim.gateway().mode(), Mode::ResetToStart);
+    assert!(sim.gateway().faults().is_empty());
+    // A restart now (clean exit or crash) must not come up armed.
+    assert_eq!(sim.gateway().persistent_faults(), faults);
+    assert!(sim.run_until(60.0, &mut |_| {}, |s| s.gateway().mode() == Mode::Idle));
+    assert!(sim.gateway().persistent_faults().is_empty());
+}

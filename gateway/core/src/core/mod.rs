@@ -231,6 +231,8 @@ pub struct Gateway {
     restored: crate::safety::FaultSet,
     /// The pending mode request was made before the first tick.
     startup_request: bool,
+    /// The faults the current reset cleared ([`Gateway::persistent_faults`]).
+    reset_owed: crate::safety::FaultSet,
     counters: Counters,
 }
 
@@ -373,6 +375,7 @@ impl Gateway {
             learn_pending: false,
             restored: opts.restored_faults,
             startup_request: false,
+            reset_owed: crate::safety::FaultSet::EMPTY,
             counters: Counters {
                 trips: u64::from(opts.restored_faults.bits().count_ones()),
                 ..Counters::default()
@@ -392,6 +395,18 @@ impl Gateway {
     #[must_use]
     pub const fn faults(&self) -> crate::safety::FaultSet {
         self.latch.faults()
+    }
+
+    /// What a restart must come back with ([`crate::persist`]): the latched faults, and
+    /// while reset-to-start is still under way, the faults the reset cleared (they are only
+    /// paid off once the machine is back at the start pose and re-armed).
+    #[must_use]
+    pub fn persistent_faults(&self) -> crate::safety::FaultSet {
+        if self.mode == Mode::ResetToStart {
+            self.latch.faults().union(self.reset_owed)
+        } else {
+            self.latch.faults()
+        }
     }
 
     /// The first trip since the last reset, with its time.
@@ -503,6 +518,7 @@ impl Gateway {
         self.mode = to;
         if to != Mode::ResetToStart {
             self.reset = None;
+            self.reset_owed = crate::safety::FaultSet::EMPTY;
         }
         self.record_safety(out, now_ns, SafetyEvent::ModeChanged { from, to });
     }

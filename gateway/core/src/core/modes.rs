@@ -80,6 +80,8 @@ impl Gateway {
                     self.record_safety(out, now_ns, SafetyEvent::ResetRejected { blocking });
                     return;
                 }
+                // A reset during reset-to-start keeps what the first one still owes.
+                self.reset_owed = self.persistent_faults();
                 self.latch.clear();
                 self.supervisor.reset();
                 self.failures = 0;
