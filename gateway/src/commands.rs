@@ -413,6 +413,23 @@ pub fn check_config(path: &Path) -> Result<String, GatewayError> {
             "disabled".into()
         }
     ));
+    // What `gateway run` would restore from the state file (a check, not a failure: a
+    // corrupt file makes the gateway come up faulted, which is safe).
+    let state_path = cfg.state_file_path();
+    let restored = persist::restore(&state_path);
+    s.push_str(&format!(
+        "  state file      {} ({})\n",
+        state_path.display(),
+        match (&restored.error, restored.previous) {
+            (Some(e), _) => format!("UNUSABLE: {e}; run comes up faulted (state_file)"),
+            (None, None) => "none yet: first start".into(),
+            (None, Some(_)) if restored.faults.is_empty() => "clean, nothing latched".into(),
+            (None, Some(_)) => format!(
+                "run comes up faulted: {}",
+                gateway_core::fault::fault_names(restored.faults.bits()).join(", ")
+            ),
+        }
+    ));
     s.push_str(&format!(
         "  start pose      {:?} deg\n  plant           {}\n",
         cfg.machine.start_pose_deg,
@@ -682,6 +699,44 @@ mod tests {
             .unwrap();
         let e = check_config(&cfg).unwrap_err().to_string();
         assert!(e.contains("chmod"), "{e}");
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+    /// Issue 13, finding 4: check-config says what a run would restore.
+    #[test]
+    fn check_config_reports_the_state_file() {
+        let dir = std::env::temp_dir().join(format!("gw-checkstate-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let configs = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs");
+        let cfg = dir.join("gw.toml");
+        std::fs::write(
+            &cfg,
+            format!(
+                "include = \"{}\"\n[link]\nenabled = false\n[safety]\nstate_file = \"state.json\"\n",
+                configs.join("excavator-22t.toml").display()
+            ),
+        )
+        .unwrap();
+        let out = check_config(&cfg).unwrap();
+        assert!(out.contains("state.json (none yet: first start)"), "{out}");
+        let st = |status| persist::SafetyState {
+            status,
+            faults: FaultSet::EMPTY,
+        };
+        persist::write_atomic(&dir.join("state.json"), &st(persist::RunStatus::Running)).unwrap();
+        let out = check_config(&cfg).unwrap();
+        assert!(
+            out.contains("run comes up faulted: unclean_shutdown"),
+            "{out}"
+        );
+        persist::write_atomic(&dir.join("state.json"), &st(persist::RunStatus::Clean)).unwrap();
+        assert!(
+            check_config(&cfg)
+                .unwrap()
+                .contains("clean, nothing latched")
+        );
+        std::fs::write(dir.join("state.json"), "x").unwrap();
+        let out = check_config(&cfg).unwrap();
+        assert!(out.contains("UNUSABLE") && out.contains("corrupt"), "{out}");
         let _ = std::fs::remove_dir_all(&dir);
     }
 }
