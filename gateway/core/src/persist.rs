@@ -20,8 +20,15 @@
 //!   it over the old one, `fsync` the directory. A crash at any point leaves either the old or
 //!   the new state, never a torn file.
 //!
+//! A write takes milliseconds to tens of milliseconds (the `fsync`s: 10.7 ms p50, 43.5 ms p99,
+//! 74 ms max over 200 writes on the CI machine's ext4), so it never runs in the 20 ms tick;
+//! [`StatePersister::update`] costs about 1.3 µs (p50) and allocates nothing. A crash between a
+//! trip and its write still comes back `Faulted`: the file says `running`, so the restart
+//! restores `unclean_shutdown`.
+//!
 //! Only an operator reset clears the latched set (the core's reset → reset-to-start flow); the
-//! cleared set reaches the file like any other change. Deleting the file by hand is the only
+//! cleared set reaches the file like any other change, once reset-to-start has completed
+//! ([`crate::core::Gateway::persistent_faults`]: until then the file keeps the faults). Deleting the file by hand is the only
 //! other way, and it is not a reset: keep it out of log clean-up.
 
 use std::io::{self, Write as _};

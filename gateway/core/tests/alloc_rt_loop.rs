@@ -16,6 +16,7 @@ use gateway_core::core::{Gateway, GatewayOptions};
 use gateway_core::logging::{LogOptions, LogWriter};
 use gateway_core::outputs::Outputs;
 use gateway_core::rt::{self, RtIo, RtStats};
+use gateway_core::safety::{Fault, FaultSet};
 use gateway_core::transport::{CanPort, Transport, channel};
 
 #[global_allocator]
@@ -41,6 +42,8 @@ fn two_seconds_of_the_running_loop_allocate_nothing() {
     )
     .unwrap();
     let path = std::env::temp_dir().join(format!("gw-alloc-loop-{}.mcap", std::process::id()));
+    let state_path =
+        std::env::temp_dir().join(format!("gw-alloc-loop-{}-state.json", std::process::id()));
     let writer = LogWriter::create(LogOptions {
         path: path.clone(),
         compression: Compression::Zstd,
@@ -60,7 +63,10 @@ fn two_seconds_of_the_running_loop_allocate_nothing() {
             transport: Transport::from_port(CanPort::Channel(port), "sim0"),
             link: None,
             log: Some(writer.sink()),
-            state: None,
+            // The safety state file's writer: the loop checks it every iteration.
+            state: Some(
+                gateway_core::persist::StatePersister::start(&state_path, FaultSet::EMPTY).unwrap(),
+            ),
         };
         let mut out = Outputs::new(4096);
         let mut stats = RtStats::default();
@@ -117,8 +123,21 @@ fn two_seconds_of_the_running_loop_allocate_nothing() {
         .unwrap();
         testkit::disarm();
         assert_eq!(exit, rt::Exit::Shutdown);
-        (testkit::thread_allocations(), stats)
+        let allocs = testkit::thread_allocations();
+        // Handing a changed latched set to the state writer allocates nothing either.
+        let st = io.state.take().unwrap();
+        assert!(!st.failed());
+        let mut f = FaultSet::EMPTY;
+        f.insert(Fault::LinkLoss);
+        let ((), n) = testkit::counted(|| {
+            st.update(f);
+            st.update(FaultSet::EMPTY);
+        });
+        assert_eq!(n, 0, "StatePersister::update allocated");
+        st.finish(FaultSet::EMPTY, true).unwrap();
+        (allocs, stats)
     });
+    let _ = std::fs::remove_file(&state_path);
     stop.store(true, Ordering::Relaxed);
     let _ = machine.join();
     let log = writer.finish(vec![]).unwrap();
