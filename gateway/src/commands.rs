@@ -74,7 +74,8 @@ pub struct RunReport {
     pub task_started: bool,
     /// The core's mode at exit.
     pub mode: Mode,
-    /// Faults latched at exit (what the state file now holds, with status `clean`).
+    /// Faults latched at exit (the state file holds these with status `clean`, plus the
+    /// faults a reset cleared if reset-to-start had not completed).
     pub faults: FaultSet,
 }
 

@@ -323,8 +323,8 @@ struct StateSync {
     failure_reported: bool,
 }
 
-/// Hands a changed latched set ([`Gateway::persistent_faults`]) to the persister (no disk access here), and trips
-/// `state_file` in the core once when a write has failed.
+/// Hands a changed latched set ([`Gateway::persistent_faults`]) to the persister (no disk
+/// access here), and trips `state_file` in the core once when a write has failed.
 fn sync_state(
     gw: &mut Gateway,
     io: &mut RtIo,
