@@ -32,12 +32,31 @@ fn cfg(dir: &Path) -> GatewayConfig {
     assert!(c.task.file.is_some());
     c.logging.enabled = false;
     c.safety.state_file = Some(dir.join("state.json").display().to_string());
-    // A shared 2-core machine: a late tick must not be what these tests see.
+    // A shared 2-core machine with other builds running: a late tick or a starved simulation
+    // thread must not be what these tests see (they are about the state file, not timing).
     c.safety.overrun_tolerance_ms = 200;
+    let sn = &mut c.sensors;
+    for t in [
+        &mut sn.boom_timeout_ms,
+        &mut sn.arm_timeout_ms,
+        &mut sn.swing_timeout_ms,
+        &mut sn.engine_timeout_ms,
+        &mut sn.valve_feedback_timeout_ms,
+    ] {
+        *t = (*t).max(500);
+    }
+    c.safety.command_max_age_ms = c.safety.command_max_age_ms.max(500);
+    c.safety.max_controller_failures = 100;
     c
 }
 
+/// One real-time run at a time: each is a loop thread and a simulated machine in real time.
+static SERIAL: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
 fn run(c: &GatewayConfig, secs: f64, reset: bool) -> RunReport {
+    let _one = SERIAL
+        .lock()
+        .unwrap_or_else(std::sync::PoisonError::into_inner);
     let law = ControlLaw::Pid(ControlLaw::pid(c).unwrap());
     commands::run(
         c,
@@ -79,7 +98,12 @@ fn after_a_crash_it_comes_up_faulted_and_the_task_file_does_not_run() {
     let r = run(&c, 1.5, false);
     assert_eq!(r.restored, set(&[Fault::UncleanShutdown]));
     assert_eq!(r.mode, Mode::Faulted);
-    assert_eq!(r.faults, set(&[Fault::UncleanShutdown]));
+    assert_eq!(
+        r.faults,
+        set(&[Fault::UncleanShutdown]),
+        "{:?}",
+        gateway_core::fault::fault_names(r.faults.bits())
+    );
     assert!(!r.task_started);
     assert_eq!(r.counters.controller_steps, 0, "the controller ran");
     // An orderly exit now, still latched.
@@ -137,7 +161,12 @@ fn an_operator_reset_clears_it_persistently_and_then_the_task_file_runs_again() 
     let r = run(&c, 4.0, true);
     assert_eq!(r.restored, set(&[Fault::LinkLoss, Fault::UncleanShutdown]));
     assert!(!r.task_started);
-    assert_eq!(r.mode, Mode::Idle, "{:?}", r.faults);
+    assert_eq!(
+        r.mode,
+        Mode::Idle,
+        "{:?}",
+        gateway_core::fault::fault_names(r.faults.bits())
+    );
     assert!(r.faults.is_empty());
     assert_eq!(
         state(&c),
@@ -150,7 +179,12 @@ fn an_operator_reset_clears_it_persistently_and_then_the_task_file_runs_again() 
     let r = run(&c, 1.5, false);
     assert!(r.restored.is_empty());
     assert!(r.task_started);
-    assert_eq!(r.mode, Mode::Run, "{:?}", r.faults);
+    assert_eq!(
+        r.mode,
+        Mode::Run,
+        "{:?}",
+        gateway_core::fault::fault_names(r.faults.bits())
+    );
     assert!(r.counters.controller_steps > 0);
     assert_eq!(state(&c).status, RunStatus::Clean);
     let _ = std::fs::remove_dir_all(&d);
