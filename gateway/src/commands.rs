@@ -79,6 +79,28 @@ pub struct RunReport {
     pub faults: FaultSet,
 }
 
+impl RunReport {
+    /// Why the run must exit non-zero although the loop ended normally: the MCAP log stopped
+    /// (write error, disk full, free-space guard) or `log_failure` was latched.
+    #[must_use]
+    pub fn failure(&self) -> Option<String> {
+        if let Some(l) = &self.log
+            && (l.error.is_some()
+                || l.state
+                    .is_some_and(|s| s != gateway_core::logging::LogState::Ok))
+        {
+            return Some(format!(
+                "the MCAP log {} stopped during the run: {}",
+                l.path.display(),
+                l.error.as_deref().unwrap_or("unknown error")
+            ));
+        }
+        self.faults
+            .contains(gateway_core::safety::Fault::LogFailure)
+            .then(|| "log_failure was latched during the run".to_string())
+    }
+}
+
 /// The counters summary printed at exit, one `name value` per line.
 #[must_use]
 pub fn counters_table(r: &RunReport) -> String {
@@ -239,25 +261,28 @@ pub fn run(
     let writer = if cfg.logging.enabled {
         let dir = cfg.resolve_path(&cfg.logging.dir);
         let path = logging::log_path(&dir, "gateway");
-        let w = LogWriter::create(LogOptions {
-            path,
-            compression: cfg.logging.compression,
-            chunk_period_ms: cfg.logging.chunk_period_ms,
-            queue_records: cfg.logging.queue_records as usize,
-            bus_names: vec![cfg.transport.interface.clone()],
-            unix_offset_ns: clock.unix_ns(0),
-            metadata: {
-                let mut m = logging::start_metadata(cfg, "run");
-                // What the core started with, so `gateway replay` starts the same way.
-                if let Some((_, run)) = m.iter_mut().find(|(n, _)| n == "run") {
-                    run.insert(
-                        "restored_faults".into(),
-                        gateway_core::fault::fault_names(restored.faults.bits()).join(","),
-                    );
-                }
-                m
+        let w = LogWriter::create_guarded(
+            LogOptions {
+                path,
+                compression: cfg.logging.compression,
+                chunk_period_ms: cfg.logging.chunk_period_ms,
+                queue_records: cfg.logging.queue_records as usize,
+                bus_names: vec![cfg.transport.interface.clone()],
+                unix_offset_ns: clock.unix_ns(0),
+                metadata: {
+                    let mut m = logging::start_metadata(cfg, "run");
+                    // What the core started with, so `gateway replay` starts the same way.
+                    if let Some((_, run)) = m.iter_mut().find(|(n, _)| n == "run") {
+                        run.insert(
+                            "restored_faults".into(),
+                            gateway_core::fault::fault_names(restored.faults.bits()).join(","),
+                        );
+                    }
+                    m
+                },
             },
-        })?;
+            cfg.logging.min_free_bytes(),
+        )?;
         tracing::info!(path = %w.path().display(), "MCAP log");
         Some(w)
     } else {
@@ -405,10 +430,11 @@ pub fn check_config(path: &Path) -> Result<String, GatewayError> {
         "  logging         {}\n",
         if cfg.logging.enabled {
             format!(
-                "{} ({:?}, chunk every {} ms)",
+                "{} ({:?}, chunk every {} ms, stops below {} MB free)",
                 cfg.resolve_path(&cfg.logging.dir).display(),
                 cfg.logging.compression,
-                cfg.logging.chunk_period_ms
+                cfg.logging.chunk_period_ms,
+                cfg.logging.min_free_mb
             )
         } else {
             "disabled".into()
@@ -675,6 +701,69 @@ pub fn log_info(path: &Path) -> Result<String, GatewayError> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Issue 13, finding 6: a run whose MCAP log stopped (write error, disk full, the
+    /// free-space guard) or that latched `log_failure` is a failed run: `gateway run` exits
+    /// non-zero on `RunReport::failure`.
+    #[test]
+    fn a_run_whose_log_stopped_is_a_failure() {
+        use gateway_core::logging::LogState;
+        use gateway_core::safety::{Fault, FaultSet};
+        let mut r = RunReport {
+            counters: Counters::default(),
+            stats: RtStats::default(),
+            transport: TransportCounters::default(),
+            link: None,
+            log: Some(LogSummary::default()),
+            exit: rt::Exit::Shutdown,
+            restored: FaultSet::EMPTY,
+            state_error: None,
+            state_write_error: None,
+            task_started: false,
+            mode: Mode::Idle,
+            faults: FaultSet::EMPTY,
+        };
+        assert_eq!(r.failure(), None);
+        if let Some(l) = r.log.as_mut() {
+            l.state = Some(LogState::LowSpace);
+            l.error = Some("free space 1 bytes below logging.min_free_mb".into());
+        }
+        assert!(r.failure().unwrap().contains("min_free_mb"));
+        r.log = Some(LogSummary {
+            state: Some(LogState::WriteFailed),
+            error: Some("write: No space left on device".into()),
+            ..LogSummary::default()
+        });
+        assert!(r.failure().unwrap().contains("No space left"));
+        r.log = None;
+        r.faults.insert(Fault::LogFailure);
+        assert!(r.failure().unwrap().contains("log_failure"));
+    }
+
+    /// `[logging] min_free_mb`: no log is started (and so no run) with less free space.
+    #[test]
+    fn gateway_run_refuses_to_start_below_min_free_mb() {
+        let configs = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs");
+        let mut cfg = GatewayConfig::load(&configs.join("demo.toml")).unwrap();
+        let dir = std::env::temp_dir().join(format!("gw-minfree-{}", std::process::id()));
+        cfg.logging.enabled = true;
+        cfg.logging.dir = dir.display().to_string();
+        cfg.logging.min_free_mb = 1_000_000;
+        let law = ControlLaw::Pid(ControlLaw::pid(&cfg).unwrap());
+        let opts = RunOptions {
+            rt_priority: None,
+            lock_memory: false,
+            duration: Some(Duration::from_millis(100)),
+            start_task: false,
+            reset: false,
+        };
+        let Err(e) = run(&cfg, law, &opts) else {
+            panic!("a run started with less free space than logging.min_free_mb");
+        };
+        let e = e.to_string();
+        assert!(e.contains("logging.min_free_mb"), "{e}");
+        let _ = std::fs::remove_dir_all(&dir);
+    }
 
     /// Issue 13, finding 8: a missing or group/world-readable key file fails the check.
     #[test]

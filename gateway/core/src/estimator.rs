@@ -178,6 +178,8 @@ struct Slope {
     timeout_ns: u64,
     roll_rad: Option<f64>,
     faults: [Fault; 3],
+    /// Samples in a row bit-identical to the one before.
+    identical: u32,
 }
 
 /// The swing channel.
@@ -188,6 +190,8 @@ struct Swing {
     max_rate_rad_s: f64,
     timeout_ns: u64,
     speed_field_rad_s: f64,
+    /// Samples in a row bit-identical to the one before.
+    identical: u32,
 }
 
 /// The estimate at one tick.
@@ -231,6 +235,7 @@ pub struct Estimator {
     a_window_ns: u64,
     min_samples: u32,
     use_kernel_ts: bool,
+    kernel_ts_max_lag_ns: u64,
     compensate_latency: bool,
     jump_noise_rad: f64,
     rate_margin: f64,
@@ -256,6 +261,7 @@ impl Estimator {
             timeout_ns: u64::from(timeout_ms) * MS,
             roll_rad: None,
             faults,
+            identical: 0,
         };
         Self {
             boom: slope(
@@ -287,11 +293,18 @@ impl Estimator {
                 max_rate_rad_s: vmax[0],
                 timeout_ns: u64::from(s.swing_timeout_ms) * MS,
                 speed_field_rad_s: 0.0,
+                identical: 0,
             },
             v_window_ns: u64::from(s.velocity_window_ms) * MS,
             a_window_ns: u64::from(s.acceleration_window_ms) * MS,
             min_samples: s.min_samples,
             use_kernel_ts: s.use_kernel_timestamps,
+            kernel_ts_max_lag_ns: u64::from(
+                s.boom_timeout_ms
+                    .min(s.arm_timeout_ms)
+                    .min(s.swing_timeout_ms),
+            ) * MS
+                / 4,
             compensate_latency: s.compensate_latency,
             jump_noise_rad: safety.jump_noise_deg * DEG,
             rate_margin: safety.rate_margin,
@@ -300,9 +313,20 @@ impl Estimator {
         }
     }
 
+    /// The time a sample counts from, for the estimate and for liveness. A kernel stamp is
+    /// used only when it is plausible on the monotonic handling time `now_ns`: not later than
+    /// it, and at most `kernel_ts_max_lag_ns` earlier (a quarter of the shortest sensor
+    /// timeout). Anything else (a frame stamped across a wall-clock step, a shell that
+    /// converted with a stale offset) counts from `now_ns`: at worst the sample is judged
+    /// fresher by the backlog, never older, so a clock step can neither trip a false timeout
+    /// nor widen one.
     fn sample_time(&self, now_ns: u64, kernel_ts_ns: Option<u64>) -> u64 {
         match kernel_ts_ns {
-            Some(k) if self.use_kernel_ts => k,
+            Some(k)
+                if self.use_kernel_ts && k <= now_ns && now_ns - k <= self.kernel_ts_max_lag_ns =>
+            {
+                k
+            }
             _ => now_ns,
         }
     }
@@ -378,6 +402,7 @@ impl Estimator {
             Inclinometer::Boom => &mut self.boom,
             Inclinometer::Arm => &mut self.arm,
         };
+        ch.identical = identical_run(&ch.ring, p, ch.identical);
         ch.ring.push(t, p);
         ch.roll_rad = roll;
         Ok(())
@@ -412,6 +437,7 @@ impl Estimator {
             Fault::SwingSensorRate,
         )?;
         self.swing.unwrap = unwrap;
+        self.swing.identical = identical_run(&self.swing.ring, angle, self.swing.identical);
         self.swing.ring.push(t, angle);
         self.swing.speed_field_rad_s = r.speed_rad_s;
         Ok(())
@@ -445,6 +471,11 @@ impl Estimator {
             engine_time_ns: self.engine_time_ns(),
             rolls: self.rolls(),
             swing_speed_field: self.swing_speed_field(),
+            identical: [
+                self.swing.identical,
+                self.boom.identical,
+                self.arm.identical,
+            ],
         }
     }
 
@@ -530,6 +561,19 @@ pub struct SensorSnapshot {
     pub rolls: Option<(f64, f64)>,
     /// The swing encoder's own speed field (rad/s) of its newest frame.
     pub swing_speed_field: f64,
+    /// Accepted samples in a row whose raw reading is bit-identical to the one before, per
+    /// sensor `[swing encoder, boom inclinometer, arm inclinometer]` (a frozen sensor repeats
+    /// its last value; a live one moving shows noise and motion).
+    pub identical: [u32; 3],
+}
+
+/// The run of bit-identical samples after adding `v` to `ring`: the decode is deterministic,
+/// so an identical raw reading gives an identical value.
+fn identical_run(ring: &Ring, v: f64, run: u32) -> u32 {
+    match ring.newest() {
+        Some((_, prev)) if prev.to_bits() == v.to_bits() => run.saturating_add(1),
+        _ => 0,
+    }
 }
 
 /// Longest model history the gateway keeps.

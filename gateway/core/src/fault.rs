@@ -34,7 +34,8 @@ pub enum Fault {
     RollMismatch = 13,
     /// The swing encoder's speed field disagrees with its position's derivative.
     SwingSpeedMismatch = 14,
-    /// A joint did not move although its valve was held open (stuck sensor, jammed spool).
+    /// A joint moved less than the slowest plausible motion for its open valve (frozen sensor,
+    /// stalled joint, jammed spool): `safety.response`.
     NoResponse = 15,
     /// The valve driver reports an error state or a state contradicting the command.
     ValveMismatch = 16,
@@ -50,28 +51,39 @@ pub enum Fault {
     ControllerFault = 21,
     /// Link heartbeat silent beyond `safety.link_timeout_ms` while moving under it.
     LinkLoss = 22,
-    /// Too many forged / replayed / stale / malformed datagrams.
+    /// Authenticated anomalies on the link: datagrams that passed the tag under our key but
+    /// were replayed, stale, from the future, from a superseded session or malformed inside,
+    /// `safety.link_rejects_to_trip` of them within `safety.link_reject_window_ms`.
     LinkRejects = 23,
     /// The CAN controller went bus-off.
     BusOff = 24,
     /// Reset-to-start did not reach the start pose in `safety.reset.timeout_s`.
     ResetTimeout = 25,
+    /// Unauthenticated junk (bad tag, malformed, wrong version) above
+    /// `safety.link_flood_rate_per_s` for `safety.link_flood_sustain_s` seconds in a row.
+    LinkFlood = 26,
+    /// The MCAP log stopped: a write error (disk full, I/O error) or the free-space guard
+    /// (`logging.min_free_mb`). No motion without a record of it.
+    LogFailure = 27,
+    /// A sensor repeated a bit-identical reading while its joint was expected to move
+    /// (`safety.response.identical_samples`).
+    FrozenReading = 28,
     /// A frame on one of the gateway's command PGNs (valve command, TSC1, payload) carrying
     /// the gateway's own source address arrived: another node is commanding in our name.
     /// SocketCAN never delivers a socket's own frames back to it (`CAN_RAW_RECV_OWN_MSGS`
     /// off), so any such frame is someone else's.
-    ForeignCommander = 26,
+    ForeignCommander = 29,
     /// The previous run did not end in an orderly shutdown (crash, kill, power loss): restored
     /// from the state file at start (`safety.state_file`).
-    UncleanShutdown = 27,
+    UncleanShutdown = 30,
     /// The persisted safety state (`safety.state_file`) could not be read, parsed or
     /// written: at start the gateway cannot know what was latched, so it comes up faulted.
-    StateFile = 28,
+    StateFile = 31,
 }
 
 impl Fault {
     /// Every fault, in bit order.
-    pub const ALL: [Fault; 29] = [
+    pub const ALL: [Fault; 32] = [
         Self::BoomSensorTimeout,
         Self::ArmSensorTimeout,
         Self::SwingSensorTimeout,
@@ -98,6 +110,9 @@ impl Fault {
         Self::LinkRejects,
         Self::BusOff,
         Self::ResetTimeout,
+        Self::LinkFlood,
+        Self::LogFailure,
+        Self::FrozenReading,
         Self::ForeignCommander,
         Self::UncleanShutdown,
         Self::StateFile,
@@ -139,6 +154,9 @@ impl Fault {
             Self::LinkRejects => "link_rejects",
             Self::BusOff => "bus_off",
             Self::ResetTimeout => "reset_timeout",
+            Self::LinkFlood => "link_flood",
+            Self::LogFailure => "log_failure",
+            Self::FrozenReading => "frozen_reading",
             Self::ForeignCommander => "foreign_commander",
             Self::UncleanShutdown => "unclean_shutdown",
             Self::StateFile => "state_file",

@@ -41,6 +41,12 @@ pub enum Mode {
 }
 
 impl Mode {
+    /// The modes that drive the valves: run, collect and reset-to-start.
+    #[must_use]
+    pub const fn is_moving(self) -> bool {
+        matches!(self, Self::Run | Self::Collect | Self::ResetToStart)
+    }
+
     /// Lower-case name, as logged.
     #[must_use]
     pub const fn name(self) -> &'static str {
@@ -269,6 +275,18 @@ pub enum LinkDrop {
     OutOfOrder,
 }
 
+impl LinkDrop {
+    /// Every reason, in discriminant order.
+    pub const ALL: [Self; 6] = [
+        Self::Tag,
+        Self::Replayed,
+        Self::Stale,
+        Self::Malformed,
+        Self::Disabled,
+        Self::OutOfOrder,
+    ];
+}
+
 /// What happened on the link.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum LinkEvent {
@@ -284,11 +302,16 @@ pub enum LinkEvent {
         age_ns: i64,
     },
     /// A dropped datagram.
+    /// Dropped datagrams, aggregated: at most one record per reason per
+    /// [`crate::core::DROP_RECORD_INTERVAL_NS`], carrying how many were dropped for that
+    /// reason since the previous record (a flood writes a bounded log).
     Dropped {
         /// Why.
         reason: LinkDrop,
-        /// Its length.
+        /// The length of the last one.
         len: u16,
+        /// How many (≥ 1).
+        count: u32,
     },
     /// Heartbeat silence beyond `safety.link_timeout_ms`.
     Timeout,

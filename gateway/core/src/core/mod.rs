@@ -37,7 +37,7 @@ use drivers::busmap::BusMessage;
 use drivers::engine::RollingCounter;
 use drivers::link::{
     Direction, Goal, LinkKey, LinkMessage, LinkReceiver, LinkSender, ModeRequest, ReceiverLimits,
-    Telemetry,
+    SessionId, Telemetry,
 };
 use drivers::payload::PayloadCommand;
 use drivers::{BusMap, CanFrame, DecodeError, Joint, LinkError};
@@ -66,6 +66,21 @@ mod tick;
 /// How long a run or collect request waits for the devices to come alive before it is refused
 /// (start-up: the request is made before the first frames arrive).
 pub const REQUEST_WAIT_NS: u64 = 2_000_000_000;
+
+/// At most one `/udp/link` drop record per drop reason per this interval (1 s); it carries the
+/// number of datagrams dropped for that reason since the previous one. The first drop after a
+/// quiet interval is recorded at once; the rest of a burst at the end of the interval
+/// ([`Gateway::tick`]). 200 000 forged datagrams in 4 s write ≤ 6 records, not 200 000.
+pub const DROP_RECORD_INTERVAL_NS: u64 = 1_000_000_000;
+
+/// Drops of one reason not yet recorded.
+#[derive(Debug, Clone, Copy, Default)]
+struct DropLog {
+    pending: u32,
+    len: u16,
+    /// No record for this reason before this time.
+    next_ns: u64,
+}
 
 /// Construction options that are not configuration.
 pub struct GatewayOptions {
@@ -160,10 +175,10 @@ struct Payload {
     kg: f64,
 }
 
-/// Who asked for the current moving mode.
+/// Who asked for a mode: a station on the link (its session) or the local operator.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 enum Origin {
-    Link,
+    Link(SessionId),
     Local,
 }
 
@@ -195,7 +210,9 @@ pub struct Gateway {
     collector: Collector,
 
     mode: Mode,
-    origin: Origin,
+    /// When the current mode was entered: a moving mode's first command may take up to
+    /// `command_max_age_ms` from here.
+    mode_since_ns: u64,
     /// A mode request, where it came from, and when.
     pending_mode: Option<(ModeRequest, Origin, u64)>,
     pending_goal: Option<Goal>,
@@ -207,7 +224,9 @@ pub struct Gateway {
     u_sent: [f64; 3],
     engine_req: Option<f64>,
     u_prev: [f64; 4],
-    last_cmd: Option<(u64, [f64; 3], f64)>,
+    /// The last fresh command of the current mode: time, valves, engine, source. Cleared on
+    /// every mode change, so a held command never crosses modes.
+    last_cmd: Option<(u64, [f64; 3], f64, CommandSource)>,
     /// This tick's command is the held previous one.
     held: bool,
     /// The run law stepped this tick (else it is given the tick to observe).
@@ -222,9 +241,18 @@ pub struct Gateway {
 
     link_rx: Option<LinkReceiver>,
     link_tx: Option<LinkSender>,
-    last_link_rx_ns: Option<u64>,
+    /// The station supervising the current motion (while the link is enabled, every motion
+    /// has one) and when it was last heard.
+    commander: Option<(SessionId, u64)>,
+    /// The newest heartbeat of the most recently heard sessions (as many as the receiver
+    /// keeps replay windows for) and when it arrived.
+    heartbeats: [Option<(SessionId, u64)>; drivers::link::SESSIONS],
+    link_timeout_ns: u64,
     next_telemetry_ns: u64,
     link_timed_out: bool,
+    drop_log: [DropLog; 6],
+    /// The MCAP log stopped (the shell reports it; see [`Gateway::log_stopped`]).
+    log_stop: Option<crate::logging::LogState>,
 
     learn_pending: bool,
     /// Faults restored at construction, logged at the first tick.
@@ -244,6 +272,18 @@ impl core::fmt::Debug for Gateway {
             .field("counters", &self.counters)
             .finish_non_exhaustive()
     }
+}
+
+/// `true` for the errors the receiver reports only after the tag verified under our key.
+const fn authenticated(e: &LinkError) -> bool {
+    matches!(
+        e,
+        LinkError::Replayed(_)
+            | LinkError::Stale { .. }
+            | LinkError::Future { .. }
+            | LinkError::OldSession(_)
+            | LinkError::Payload(_)
+    )
 }
 
 fn drop_reason(e: &LinkError) -> LinkDrop {
@@ -339,7 +379,7 @@ impl Gateway {
             r_yd: vec![0.0; 3 * horizon],
             collector: Collector::new(cfg, opts.collect_pid),
             mode,
-            origin: Origin::Local,
+            mode_since_ns: 0,
             pending_mode: None,
             pending_goal: None,
             runner: None,
@@ -369,9 +409,13 @@ impl Gateway {
             },
             link_rx,
             link_tx,
-            last_link_rx_ns: None,
+            commander: None,
+            heartbeats: [None; drivers::link::SESSIONS],
+            link_timeout_ns: u64::from(cfg.safety.link_timeout_ms) * MS,
             next_telemetry_ns: 0,
             link_timed_out: false,
+            drop_log: [DropLog::default(); 6],
+            log_stop: None,
             learn_pending: false,
             restored: opts.restored_faults,
             startup_request: false,
@@ -516,9 +560,18 @@ impl Gateway {
             return;
         }
         self.mode = to;
+        self.mode_since_ns = now_ns;
         if to != Mode::ResetToStart {
             self.reset = None;
             self.reset_owed = crate::safety::FaultSet::EMPTY;
+        }
+        // Nothing of one mode survives into the next: a goal sent before a stop, an idle or a
+        // reset does not run on the next `run`, and a held command is never resent in another
+        // mode (issue 13 finding 10). A run request takes its goal before the change.
+        self.pending_goal = None;
+        self.last_cmd = None;
+        if !to.is_moving() {
+            self.commander = None;
         }
         self.record_safety(out, now_ns, SafetyEvent::ModeChanged { from, to });
     }
@@ -643,23 +696,25 @@ impl Gateway {
     /// A supervisory-link datagram (decrypted in place when the suite encrypts).
     pub fn handle_link(&mut self, now_ns: u64, datagram: &mut [u8], out: &mut Outputs) {
         let len = u16::try_from(datagram.len()).unwrap_or(u16::MAX);
-        let unix_ns = self.clock.unix_ns(now_ns);
+        let unix_ns = self.clock.unix_now_ns();
         let Some(rx) = self.link_rx.as_mut() else {
-            self.counters.link_dropped[LinkDrop::Disabled as usize] += 1;
-            out.push_record(Record::Link(LinkRecord {
-                t_ns: now_ns,
-                event: LinkEvent::Dropped {
-                    reason: LinkDrop::Disabled,
-                    len,
-                },
-            }));
+            self.link_dropped(now_ns, LinkDrop::Disabled, len, out);
             return;
         };
         match rx.open(datagram, unix_ns) {
             Ok(r) => {
                 self.counters.link_accepted += 1;
-                self.last_link_rx_ns = Some(now_ns);
-                self.link_timed_out = false;
+                // Only the supervising station's datagrams keep a motion alive; a heartbeat
+                // from any other session does not (issue 13 finding 3).
+                if let Some((s, t)) = self.commander.as_mut()
+                    && *s == r.session
+                {
+                    *t = now_ns;
+                    self.link_timed_out = false;
+                }
+                if matches!(r.msg, LinkMessage::Heartbeat { .. }) {
+                    self.heard_heartbeat(r.session, now_ns);
+                }
                 out.push_record(Record::Link(LinkRecord {
                     t_ns: now_ns,
                     event: LinkEvent::Accepted {
@@ -672,7 +727,7 @@ impl Gateway {
                 match r.msg {
                     LinkMessage::Goal(g) => self.goal(now_ns, g),
                     LinkMessage::Mode(m) => {
-                        self.pending_mode = Some((m, Origin::Link, now_ns));
+                        self.pending_mode = Some((m, Origin::Link(r.session), now_ns));
                         self.startup_request = false;
                     }
                     LinkMessage::Heartbeat { .. } | LinkMessage::Telemetry(_) => {}
@@ -680,16 +735,86 @@ impl Gateway {
             }
             Err(e) => {
                 let reason = drop_reason(&e);
-                self.counters.link_dropped[reason as usize] += 1;
-                out.push_record(Record::Link(LinkRecord {
-                    t_ns: now_ns,
-                    event: LinkEvent::Dropped { reason, len },
-                }));
-                if let Some(t) = self.supervisor.link_reject(now_ns) {
+                self.link_dropped(now_ns, reason, len, out);
+                // A command superseded by a newer one is ordering between genuine stations,
+                // not an anomaly; everything else that passed the tag is.
+                let anomaly = authenticated(&e);
+                if (anomaly || reason != LinkDrop::OutOfOrder)
+                    && let Some(t) = self.supervisor.link_reject(now_ns, anomaly)
+                {
                     self.trip(now_ns, t, out);
                 }
             }
         }
+    }
+
+    /// Counts a dropped datagram and records it, aggregated (see [`DROP_RECORD_INTERVAL_NS`]).
+    fn link_dropped(&mut self, now_ns: u64, reason: LinkDrop, len: u16, out: &mut Outputs) {
+        self.counters.link_dropped[reason as usize] += 1;
+        let d = &mut self.drop_log[reason as usize];
+        d.pending = d.pending.saturating_add(1);
+        d.len = len;
+        self.flush_drops(now_ns, out);
+    }
+
+    /// Records every reason with drops pending whose interval has passed.
+    pub(super) fn flush_drops(&mut self, now_ns: u64, out: &mut Outputs) {
+        for (i, d) in self.drop_log.iter_mut().enumerate() {
+            if d.pending == 0 || now_ns < d.next_ns {
+                continue;
+            }
+            out.push_record(Record::Link(LinkRecord {
+                t_ns: now_ns,
+                event: LinkEvent::Dropped {
+                    reason: LinkDrop::ALL[i],
+                    len: d.len,
+                    count: d.pending,
+                },
+            }));
+            d.pending = 0;
+            d.next_ns = now_ns.saturating_add(DROP_RECORD_INTERVAL_NS);
+        }
+    }
+
+    /// The shell reports that the MCAP log stopped (a write error, or the free-space guard
+    /// closed it). Latches [`Fault::LogFailure`] at once, and again at every tick while it
+    /// lasts, so an operator reset does not bring motion back without a log: the machine
+    /// stays in the safe state until the gateway is restarted with a working log (design
+    /// decision, see the safety module's table and `logging.min_free_mb`). Idempotent.
+    pub fn log_stopped(&mut self, now_ns: u64, state: crate::logging::LogState, out: &mut Outputs) {
+        if state == crate::logging::LogState::Ok {
+            return;
+        }
+        let first = self.log_stop.is_none();
+        self.log_stop = Some(state);
+        if first || !self.latch.faults().contains(Fault::LogFailure) {
+            self.trip(now_ns, Trip::new(Fault::LogFailure, state.code(), 0.0), out);
+        }
+    }
+
+    /// Why the log stopped, if it did.
+    #[must_use]
+    pub const fn log_state(&self) -> Option<crate::logging::LogState> {
+        self.log_stop
+    }
+
+    fn heard_heartbeat(&mut self, session: SessionId, now_ns: u64) {
+        let slot = self
+            .heartbeats
+            .iter()
+            .position(|h| h.is_some_and(|(s, _)| s == session))
+            .or_else(|| self.heartbeats.iter().position(Option::is_none))
+            .unwrap_or_else(|| {
+                // Replace the session heard from least recently.
+                let mut oldest = 0;
+                for (i, h) in self.heartbeats.iter().enumerate() {
+                    if h.map_or(0, |(_, t)| t) < self.heartbeats[oldest].map_or(0, |(_, t)| t) {
+                        oldest = i;
+                    }
+                }
+                oldest
+            });
+        self.heartbeats[slot] = Some((session, now_ns));
     }
 
     /// A mode request from the local operator (CLI, task file). Applied at the next tick; a

@@ -10,14 +10,21 @@
 //! | plausibility: range | per frame | `safety.{boom,arm}_pitch_range_deg` |
 //! | plausibility: rate vs actuator speed | per frame | `safety.rate_margin`, `jump_noise_deg`, `machine.max_speed_deg_s` |
 //! | inter-sensor consistency | roll agreement, encoder speed field vs position | `safety.roll_mismatch_max_deg`, `swing_speed_mismatch_deg_s` |
-//! | output/input mismatch | valve held open, joint not moving; valve feedback | `safety.response.*`, `valve_mismatch_ms` |
+//! | output/input mismatch (frozen sensor, stalled joint) | motion against the slowest plausible for the open valve, armed just above the dead zone, judged within ≤ 300 ms ([`response`]) | `safety.response.*` |
+//! | frozen reading | raw readings bit-identical while the joint is expected to move ([`response`]) | `safety.response.identical_*` |
+//! | valve feedback | driver error state; flow against the command | `valve_mismatch_ms`, `valve_mismatch_flow` |
 //! | joint limits | every tick | `machine.*_limits_deg` |
 //! | Cartesian workspace (FK) | every tick ([`limits`]) | `[workspace]` |
 //! | command freshness | age of the command in the frames | `safety.command_max_age_ms` |
 //! | loop overrun | late ticks in a window | `safety.overrun_tolerance_ms`, `max_overruns`, `overrun_window_ticks` |
 //! | controller output finite and bounded, on time | [`crate::core::Gateway`] | `safety.controller_budget_ms`, `max_controller_failures` |
 //! | remote-link loss | heartbeat age | `safety.link_timeout_ms` |
-//! | forged / replayed datagrams | rejects in a window | `safety.link_rejects_to_trip`, `link_reject_window_ms` |
+//! | authenticated link anomalies (replayed, stale, future, superseded session, bad body: passed the tag) | count in a window | `safety.link_rejects_to_trip`, `link_reject_window_ms` |
+//! | unauthenticated link junk (bad tag, malformed, wrong version): counted and dropped, never tripped on by count | rate sustained (`LinkFlood`) | `safety.link_flood_rate_per_s`, `link_flood_sustain_s` |
+//! | link drop records bounded under a flood | one record per reason per second, with its count ([`crate::core::DROP_RECORD_INTERVAL_NS`]) | – |
+//! | sensor liveness independent of the wall clock | monotonic time; a kernel stamp only within ¼ of the shortest sensor timeout before the handling time ([`crate::clock::Clock::mono_from_unix`]) | – |
+//! | link age judged on the live wall clock | [`crate::clock::Clock::unix_now_ns`] | `link.max_age_ms`, `max_future_ms` |
+//! | MCAP log stopped (write error, disk full, free-space guard): `LogFailure`, trips to the safe state and re-trips after a reset while logging is down (no motion without a record); non-zero exit of `gateway run` | writer state each tick | `logging.min_free_mb` |
 //! | bus-off | transport event | – |
 //! | latched faults survive a restart | the latched set and the run status in the state file ([`crate::persist`], written atomically with `fsync` on every change); at start a run that did not end cleanly restores `unclean_shutdown`, an unreadable or corrupt file `state_file`, and the core comes up `Faulted` with them (`GatewayOptions::restored_faults`); a failed write trips `state_file`; `[task] file` starts only after a clean exit with nothing latched (tests: `tests/restart.rs`, `gateway/tests/restart.rs`) | `safety.state_file` |
 //! | no second node commanding in our name | any frame on a command PGN (valve command, TSC1, payload) with our source address trips `foreign_commander` (the kernel filter passes them; the socket never receives its own frames) | `bus.gateway_address` |
@@ -39,6 +46,7 @@
 )]
 
 pub mod reset;
+pub mod response;
 
 use crate::config::limits;
 pub use crate::fault::{Fault, FaultSet};
@@ -159,10 +167,7 @@ pub struct Supervisor {
     max_overruns: u32,
     overrun_bits: u64,
     last_tick_ns: Option<u64>,
-    response_min_u: f64,
-    response_timeout_ns: u64,
-    response_min_motion: f64,
-    response: [Option<(u64, f64)>; 3],
+    response: response::ResponseCheck,
     valve_mismatch_ns: u64,
     valve_mismatch_flow: f64,
     valve_mismatch_since: [Option<u64>; 3],
@@ -171,6 +176,7 @@ pub struct Supervisor {
     reject_window_ns: u64,
     rejects: [u64; 64],
     reject_next: usize,
+    flood: FloodMeter,
     bus_off: bool,
     overruns_total: u64,
     started_ns: Option<u64>,
@@ -212,10 +218,11 @@ impl Supervisor {
             max_overruns: s.max_overruns,
             overrun_bits: 0,
             last_tick_ns: None,
-            response_min_u: s.response.min_command,
-            response_timeout_ns: u64::from(s.response.timeout_ms) * MS,
-            response_min_motion: s.response.min_motion_deg * DEG,
-            response: [None; 3],
+            response: response::ResponseCheck::new(
+                &s.response,
+                &cfg.machine,
+                s.valve_mismatch_flow,
+            ),
             valve_mismatch_ns: u64::from(s.valve_mismatch_ms) * MS,
             valve_mismatch_flow: s.valve_mismatch_flow,
             valve_mismatch_since: [None; 3],
@@ -224,6 +231,7 @@ impl Supervisor {
             reject_window_ns: u64::from(s.link_reject_window_ms) * MS,
             rejects: [0; 64],
             reject_next: 0,
+            flood: FloodMeter::new(s.link_flood_rate_per_s, s.link_flood_sustain_s),
             bus_off: false,
             overruns_total: 0,
             started_ns: None,
@@ -416,30 +424,20 @@ impl Supervisor {
             .map(|v| Trip::new(Fault::Workspace, v.excess, 0.0))
     }
 
-    /// Output/input mismatch: a valve held at `|u| ≥ min_command` while its joint moves less
-    /// than `min_motion` for `timeout`.
-    pub fn response(&mut self, now_ns: u64, e: &Estimate, u_sent: [f64; 3]) -> Option<Trip> {
-        for j in 0..3 {
-            if !(u_sent[j].abs() >= self.response_min_u) || !e.valid[j] {
-                self.response[j] = None;
-                continue;
-            }
-            match self.response[j] {
-                None => self.response[j] = Some((now_ns, e.q[j])),
-                Some((t0, q0)) => {
-                    if (e.q[j] - q0).abs() >= self.response_min_motion {
-                        self.response[j] = Some((now_ns, e.q[j]));
-                    } else if now_ns.saturating_sub(t0) >= self.response_timeout_ns {
-                        return Some(Trip::new(
-                            Fault::NoResponse,
-                            (e.q[j] - q0).abs() / DEG,
-                            self.response_min_motion / DEG,
-                        ));
-                    }
-                }
-            }
-        }
-        None
+    /// Plausibility of command, valve flow and joint motion ([`response`]): `no_response`
+    /// when a joint moves less than the slowest plausible motion for its open valve,
+    /// `frozen_reading` when a sensor repeats a bit-identical reading while its joint is
+    /// expected to move.
+    pub fn response(
+        &mut self,
+        now_ns: u64,
+        e: &Estimate,
+        u_sent: [f64; 3],
+        fb: &[Option<ValveFeedback>; 3],
+        identical: [u32; 3],
+    ) -> Option<Trip> {
+        self.response
+            .check(now_ns, e.q, e.valid, u_sent, fb, identical)
     }
 
     /// Valve driver feedback against the command sent: an error state trips at once; a flow
@@ -492,8 +490,16 @@ impl Supervisor {
         })
     }
 
-    /// A rejected datagram at `now_ns`.
-    pub fn link_reject(&mut self, now_ns: u64) -> Option<Trip> {
+    /// A rejected datagram at `now_ns`. `authenticated`: it passed the tag under our key
+    /// (replayed, stale, from the future, from a superseded session, malformed inside): an
+    /// anomaly only a key holder or a replayer of our own traffic can cause, counted against
+    /// `link_rejects_to_trip` in `link_reject_window_ms` (`LinkRejects`). Anything else is
+    /// a stranger's junk, which anyone on the network can send: it never trips by count,
+    /// only by a sustained rate (`LinkFlood`).
+    pub fn link_reject(&mut self, now_ns: u64, authenticated: bool) -> Option<Trip> {
+        if !authenticated {
+            return self.flood.junk(now_ns);
+        }
         if self.rejects_to_trip == 0 {
             return None;
         }
@@ -517,9 +523,64 @@ impl Supervisor {
     /// the transport clears).
     pub fn reset(&mut self) {
         self.overrun_bits = 0;
-        self.response = [None; 3];
+        self.response.reset();
         self.valve_mismatch_since = [None; 3];
         self.rejects = [0; 64];
+        self.flood.reset();
+    }
+}
+
+/// Unauthenticated datagrams per whole second (on the monotonic clock); a trip when more than
+/// `rate` arrive in each of `sustain` consecutive seconds. Fixed-size state, no allocation.
+#[derive(Debug, Clone, Copy)]
+struct FloodMeter {
+    rate: u32,
+    sustain: u32,
+    /// The current second (`now / 1 s`) and its count.
+    second: u64,
+    count: u32,
+    /// Consecutive whole seconds above the rate that ended just before `second`.
+    streak: u32,
+}
+
+impl FloodMeter {
+    const fn new(rate: u32, sustain: u32) -> Self {
+        Self {
+            rate,
+            sustain: if sustain == 0 { 1 } else { sustain },
+            second: 0,
+            count: 0,
+            streak: 0,
+        }
+    }
+
+    fn junk(&mut self, now_ns: u64) -> Option<Trip> {
+        if self.rate == 0 {
+            return None;
+        }
+        let s = now_ns / 1_000_000_000;
+        if s != self.second {
+            self.streak = if self.count > self.rate && s == self.second + 1 {
+                self.streak.saturating_add(1)
+            } else {
+                0
+            };
+            self.second = s;
+            self.count = 0;
+        }
+        self.count = self.count.saturating_add(1);
+        (self.count > self.rate && self.streak + 1 >= self.sustain).then(|| {
+            Trip::new(
+                Fault::LinkFlood,
+                f64::from(self.count),
+                f64::from(self.rate),
+            )
+        })
+    }
+
+    const fn reset(&mut self) {
+        self.count = 0;
+        self.streak = 0;
     }
 }
 
