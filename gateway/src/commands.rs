@@ -25,7 +25,10 @@ use gateway_core::core::{Counters, Gateway, GatewayOptions};
 use gateway_core::link::LinkEndpoint;
 use gateway_core::logging::{self, LogOptions, LogSummary, LogWriter};
 use gateway_core::outputs::Outputs;
+use gateway_core::persist::{self, StatePersister};
+use gateway_core::record::Mode;
 use gateway_core::rt::{self, RtIo, RtStats};
+use gateway_core::safety::FaultSet;
 use gateway_core::transport::{CanPort, Transport, TransportCounters, channel};
 
 /// `gateway run` options beyond the config file.
@@ -37,8 +40,12 @@ pub struct RunOptions {
     pub lock_memory: bool,
     /// Stop after this long (default: at SIGINT/SIGTERM).
     pub duration: Option<Duration>,
-    /// Start `[task] file` at once (goal + run request), as the config says.
+    /// Start `[task] file` at once (goal + run request), as the config says: only when the
+    /// previous run ended cleanly with nothing latched (see [`run`]).
     pub start_task: bool,
+    /// Request an operator reset at start (`gateway run --reset`): clears the faults restored
+    /// from the state file through reset-to-start, like `gateway remote … mode reset`.
+    pub reset: bool,
 }
 
 /// What a `run` did.
@@ -56,8 +63,20 @@ pub struct RunReport {
     pub log: Option<LogSummary>,
     /// Why the loop ended.
     pub exit: rt::Exit,
-    /// Faults latched at exit.
-    pub faults: gateway_core::safety::FaultSet,
+    /// Faults restored from the state file at start.
+    pub restored: FaultSet,
+    /// Why the state file could not be used (then `restored` is `state_file`).
+    pub state_error: Option<String>,
+    /// A write of the state file failed during the run or at exit (`gateway run` then exits
+    /// non-zero: the next start may not know what was latched).
+    pub state_write_error: Option<String>,
+    /// `[task] file` was started.
+    pub task_started: bool,
+    /// The core's mode at exit.
+    pub mode: Mode,
+    /// Faults latched at exit (the state file holds these with status `clean`, plus the
+    /// faults a reset cleared if reset-to-start had not completed).
+    pub faults: FaultSet,
 }
 
 impl RunReport {
@@ -125,6 +144,25 @@ pub fn counters_table(r: &RunReport) -> String {
         ),
     );
     row("log_dropped", st.log_dropped.to_string());
+    let names = |f: FaultSet| {
+        let n = gateway_core::fault::fault_names(f.bits());
+        if n.is_empty() {
+            "-".to_string()
+        } else {
+            n.join(",")
+        }
+    };
+    row("faults_restored", names(r.restored));
+    row(
+        "faults_at_exit",
+        format!("{} ({:?})", names(r.faults), r.mode),
+    );
+    if let Some(e) = &r.state_error {
+        row("state_file_error_at_start", e.clone());
+    }
+    if let Some(e) = &r.state_write_error {
+        row("state_file_write_error", e.clone());
+    }
     row("safe_state_frames_at_exit", st.shutdown_frames.to_string());
     if let Some(l) = &r.log {
         row("log_file", l.path.display().to_string());
@@ -136,6 +174,17 @@ pub fn counters_table(r: &RunReport) -> String {
     }
     s
 }
+
+/// What the loop thread hands back: the core, the shell's stats, the transport's and the
+/// link's counters, why it stopped, and a failed state-file write.
+type LoopResult = (
+    Gateway,
+    RtStats,
+    TransportCounters,
+    Option<gateway_core::link::EndpointCounters>,
+    rt::Exit,
+    Option<String>,
+);
 
 /// `gateway run`: the real-time gateway until SIGINT/SIGTERM (or `opts.duration`). The loop
 /// runs on a thread of its own (the one that gets the real-time priority); the MCAP writer and
@@ -160,6 +209,21 @@ pub fn run(
     } else {
         None
     };
+    // The previous run's latched faults and whether it ended cleanly (issue 13, finding 4).
+    let state_path = cfg.state_file_path();
+    let restored = persist::restore(&state_path);
+    let state_error = restored.error.as_ref().map(ToString::to_string);
+    if let Some(e) = &state_error {
+        tracing::error!(
+            "{e}: coming up faulted (state_file); check the file, then reset (`gateway run --reset` or `gateway remote … mode reset`)"
+        );
+    } else if !restored.faults.is_empty() {
+        tracing::warn!(
+            faults = ?gateway_core::fault::fault_names(restored.faults.bits()),
+            file = %state_path.display(),
+            "restored from the previous run: coming up faulted; an operator reset clears them"
+        );
+    }
     let clock = Clock::monotonic();
     let session = gateway_core::link::random_session()?;
     let mut gw = Gateway::new(
@@ -169,18 +233,30 @@ pub fn run(
         GatewayOptions {
             link_key: key,
             link_session: session,
+            restored_faults: restored.faults,
             ..GatewayOptions::default()
         },
     )?;
+    // `[task] file` starts by itself only after a clean exit with nothing latched (or on a
+    // first start): after a crash or with faults restored, the operator resets and asks for
+    // the run (`gateway remote … task` + `mode run`, or a restart once the exit was clean).
+    let mut task_started = false;
     if opts.start_task
         && let Some(file) = &cfg.task.file
     {
-        {
-            let task = gateway_core::task::TaskFile::load(&cfg.resolve_path(file))?;
+        let task = gateway_core::task::TaskFile::load(&cfg.resolve_path(file))?;
+        if restored.task_may_start() {
             tracing::info!(task = %task.name, waypoints = task.waypoint_names.len(), "task from [task] file: starting it");
             gw.set_goal(0, task.goal);
             gw.request_mode(0, ModeRequest::Run);
+            task_started = true;
+        } else {
+            tracing::warn!(task = %task.name, "task from [task] file NOT started: the previous run ended with faults latched or uncleanly; reset, then request the run");
         }
+    }
+    if opts.reset {
+        tracing::info!("operator reset requested at start (--reset)");
+        gw.request_mode(0, ModeRequest::Reset);
     }
     let writer = if cfg.logging.enabled {
         let dir = cfg.resolve_path(&cfg.logging.dir);
@@ -193,7 +269,17 @@ pub fn run(
                 queue_records: cfg.logging.queue_records as usize,
                 bus_names: vec![cfg.transport.interface.clone()],
                 unix_offset_ns: clock.unix_ns(0),
-                metadata: logging::start_metadata(cfg, "run"),
+                metadata: {
+                    let mut m = logging::start_metadata(cfg, "run");
+                    // What the core started with, so `gateway replay` starts the same way.
+                    if let Some((_, run)) = m.iter_mut().find(|(n, _)| n == "run") {
+                        run.insert(
+                            "restored_faults".into(),
+                            gateway_core::fault::fault_names(restored.faults.bits()).join(","),
+                        );
+                    }
+                    m
+                },
             },
             cfg.logging.min_free_bytes(),
         )?;
@@ -215,7 +301,7 @@ pub fn run(
     let stop2 = stop.clone();
     let loop_thread = std::thread::Builder::new()
         .name("gw-loop".into())
-        .spawn(move || -> Result<(Gateway, RtStats, TransportCounters, Option<gateway_core::link::EndpointCounters>, rt::Exit), GatewayError> {
+        .spawn(move || -> Result<LoopResult, GatewayError> {
             let runtime = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
             runtime.block_on(async move {
                 let mut gw = gw;
@@ -239,7 +325,13 @@ pub fn run(
                     gateway_core::clock::set_realtime_priority(p).map_err(|m| GatewayError::Io(std::io::Error::other(m)))?;
                     tracing::info!(priority = p, "loop thread at SCHED_FIFO");
                 }
-                let mut io = RtIo { transport, link, log: sink };
+                // Marked `running` (synchronously) only now that the transports are open: a
+                // start-up failure before this leaves the previous state as it was.
+                let state = StatePersister::start(&state_path, gw.persistent_faults())?;
+                if state.failed() {
+                    tracing::error!(file = %state_path.display(), "the safety state file cannot be written: coming up faulted (state_file)");
+                }
+                let mut io = RtIo { transport, link, log: sink, state: Some(state) };
                 let mut out = Outputs::new(4096);
                 let mut stats = RtStats::default();
                 let signal = rt::shutdown_signal()?;
@@ -254,19 +346,30 @@ pub fn run(
                 };
                 tracing::info!(transport = ?cfg2.transport.kind, interface = %cfg2.transport.interface, "gateway running");
                 let exit = rt::run(&mut gw, cfg2.period_ns(), &mut io, &mut out, &mut stats, shutdown).await?;
+                // An orderly exit (the safe state is out): `clean`, with what is latched now.
+                let mut state_write_error = None;
+                if let Some(state) = io.state.take() {
+                    let failed_before = state.failed();
+                    if let Err(e) = state.finish(gw.persistent_faults(), true) {
+                        tracing::error!("{e}: the next start will not know what was latched");
+                        state_write_error = Some(e.to_string());
+                    } else if failed_before {
+                        state_write_error = Some(format!("safety state file {}: a write failed during the run", state_path.display()));
+                    }
+                }
                 stop2.store(true, std::sync::atomic::Ordering::Relaxed);
                 if let Some(h) = peer {
                     let _ = h.join();
                 }
                 let link_counters = io.link.as_ref().map(LinkEndpoint::counters);
-                Ok((gw, stats, io.transport.counters(), link_counters, exit))
+                Ok((gw, stats, io.transport.counters(), link_counters, exit, state_write_error))
             })
         })?;
     let joined = loop_thread
         .join()
         .map_err(|_| GatewayError::Io(std::io::Error::other("the loop thread panicked")))?;
     stop.store(true, std::sync::atomic::Ordering::Relaxed);
-    let (gw, stats, transport, link, exit) = match joined {
+    let (gw, stats, transport, link, exit, state_write_error) = match joined {
         Ok(v) => v,
         Err(e) => {
             if let Some(w) = writer {
@@ -283,13 +386,18 @@ pub fn run(
         None => None,
     };
     Ok(RunReport {
-        faults: gw.faults(),
         counters: *gw.counters(),
         stats,
         transport,
         link,
         log,
         exit,
+        restored: restored.faults,
+        state_error,
+        state_write_error,
+        task_started,
+        mode: gw.mode(),
+        faults: gw.faults(),
     })
 }
 
@@ -330,6 +438,23 @@ pub fn check_config(path: &Path) -> Result<String, GatewayError> {
             )
         } else {
             "disabled".into()
+        }
+    ));
+    // What `gateway run` would restore from the state file (a check, not a failure: a
+    // corrupt file makes the gateway come up faulted, which is safe).
+    let state_path = cfg.state_file_path();
+    let restored = persist::restore(&state_path);
+    s.push_str(&format!(
+        "  state file      {} ({})\n",
+        state_path.display(),
+        match (&restored.error, restored.previous) {
+            (Some(e), _) => format!("UNUSABLE: {e}; run comes up faulted (state_file)"),
+            (None, None) => "none yet: first start".into(),
+            (None, Some(_)) if restored.faults.is_empty() => "clean, nothing latched".into(),
+            (None, Some(_)) => format!(
+                "run comes up faulted: {}",
+                gateway_core::fault::fault_names(restored.faults.bits()).join(", ")
+            ),
         }
     ));
     s.push_str(&format!(
@@ -591,6 +716,11 @@ mod tests {
             link: None,
             log: Some(LogSummary::default()),
             exit: rt::Exit::Shutdown,
+            restored: FaultSet::EMPTY,
+            state_error: None,
+            state_write_error: None,
+            task_started: false,
+            mode: Mode::Idle,
             faults: FaultSet::EMPTY,
         };
         assert_eq!(r.failure(), None);
@@ -625,6 +755,7 @@ mod tests {
             lock_memory: false,
             duration: Some(Duration::from_millis(100)),
             start_task: false,
+            reset: false,
         };
         let Err(e) = run(&cfg, law, &opts) else {
             panic!("a run started with less free space than logging.min_free_mb");
@@ -658,6 +789,44 @@ mod tests {
             .unwrap();
         let e = check_config(&cfg).unwrap_err().to_string();
         assert!(e.contains("chmod"), "{e}");
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+    /// Issue 13, finding 4: check-config says what a run would restore.
+    #[test]
+    fn check_config_reports_the_state_file() {
+        let dir = std::env::temp_dir().join(format!("gw-checkstate-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let configs = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs");
+        let cfg = dir.join("gw.toml");
+        std::fs::write(
+            &cfg,
+            format!(
+                "include = \"{}\"\n[link]\nenabled = false\n[safety]\nstate_file = \"state.json\"\n",
+                configs.join("excavator-22t.toml").display()
+            ),
+        )
+        .unwrap();
+        let out = check_config(&cfg).unwrap();
+        assert!(out.contains("state.json (none yet: first start)"), "{out}");
+        let st = |status| persist::SafetyState {
+            status,
+            faults: FaultSet::EMPTY,
+        };
+        persist::write_atomic(&dir.join("state.json"), &st(persist::RunStatus::Running)).unwrap();
+        let out = check_config(&cfg).unwrap();
+        assert!(
+            out.contains("run comes up faulted: unclean_shutdown"),
+            "{out}"
+        );
+        persist::write_atomic(&dir.join("state.json"), &st(persist::RunStatus::Clean)).unwrap();
+        assert!(
+            check_config(&cfg)
+                .unwrap()
+                .contains("clean, nothing latched")
+        );
+        std::fs::write(dir.join("state.json"), "x").unwrap();
+        let out = check_config(&cfg).unwrap();
+        assert!(out.contains("UNUSABLE") && out.contains("corrupt"), "{out}");
         let _ = std::fs::remove_dir_all(&dir);
     }
 }

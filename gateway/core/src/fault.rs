@@ -68,11 +68,22 @@ pub enum Fault {
     /// A sensor repeated a bit-identical reading while its joint was expected to move
     /// (`safety.response.identical_samples`).
     FrozenReading = 28,
+    /// A frame on one of the gateway's command PGNs (valve command, TSC1, payload) carrying
+    /// the gateway's own source address arrived: another node is commanding in our name.
+    /// SocketCAN never delivers a socket's own frames back to it (`CAN_RAW_RECV_OWN_MSGS`
+    /// off), so any such frame is someone else's.
+    ForeignCommander = 29,
+    /// The previous run did not end in an orderly shutdown (crash, kill, power loss): restored
+    /// from the state file at start (`safety.state_file`).
+    UncleanShutdown = 30,
+    /// The persisted safety state (`safety.state_file`) could not be read, parsed or
+    /// written: at start the gateway cannot know what was latched, so it comes up faulted.
+    StateFile = 31,
 }
 
 impl Fault {
     /// Every fault, in bit order.
-    pub const ALL: [Fault; 29] = [
+    pub const ALL: [Fault; 32] = [
         Self::BoomSensorTimeout,
         Self::ArmSensorTimeout,
         Self::SwingSensorTimeout,
@@ -102,6 +113,9 @@ impl Fault {
         Self::LinkFlood,
         Self::LogFailure,
         Self::FrozenReading,
+        Self::ForeignCommander,
+        Self::UncleanShutdown,
+        Self::StateFile,
     ];
 
     /// Its bit in [`FaultSet::bits`].
@@ -143,7 +157,16 @@ impl Fault {
             Self::LinkFlood => "link_flood",
             Self::LogFailure => "log_failure",
             Self::FrozenReading => "frozen_reading",
+            Self::ForeignCommander => "foreign_commander",
+            Self::UncleanShutdown => "unclean_shutdown",
+            Self::StateFile => "state_file",
         }
+    }
+
+    /// The fault named `name` ([`Fault::name`]), if any.
+    #[must_use]
+    pub fn from_name(name: &str) -> Option<Self> {
+        Self::ALL.into_iter().find(|f| f.name() == name)
     }
 }
 
@@ -194,6 +217,12 @@ impl FaultSet {
         self.0 |= f.bit();
     }
 
+    /// The faults in either set.
+    #[must_use]
+    pub const fn union(self, other: Self) -> Self {
+        Self(self.0 | other.0)
+    }
+
     /// Removes everything.
     pub fn clear(&mut self) {
         self.0 = 0;
@@ -223,5 +252,9 @@ mod tests {
             [Fault::BoomSensorTimeout, Fault::BusOff]
         );
         assert_eq!(s.bits(), 1 | 1 << 24);
+        for f in Fault::ALL {
+            assert_eq!(Fault::from_name(f.name()), Some(f));
+        }
+        assert_eq!(Fault::from_name("no_such_fault"), None);
     }
 }

@@ -28,6 +28,8 @@
 //! only an operator reset leaves `Faulted`, into `ResetToStart`, which ends in `Idle` at the
 //! start pose with every check passing. Never back into `Run` or `Collect` by itself.
 //! `Stopped`: the operator's stop (outputs safe, no fault; moving again needs a request).
+//! Faults restored from the previous run ([`GatewayOptions::restored_faults`]) start the core
+//! in `Faulted` with them latched (logged as trips, value and limit null, at the first tick).
 //!
 //! No allocation after [`Gateway::new`] (tests/alloc_free.rs).
 
@@ -91,6 +93,10 @@ pub struct GatewayOptions {
     /// The PID baseline that tracks collect mode's closed-loop references; `None` runs the
     /// open-loop phases only.
     pub collect_pid: Option<Box<dyn ControlStep>>,
+    /// Faults latched when the previous run ended, or `unclean_shutdown` / `state_file`
+    /// ([`crate::persist::restore`]): non-empty, the core starts `Faulted` with them latched,
+    /// and only an operator reset (→ reset-to-start) clears them.
+    pub restored_faults: crate::safety::FaultSet,
 }
 
 impl core::fmt::Debug for GatewayOptions {
@@ -99,6 +105,7 @@ impl core::fmt::Debug for GatewayOptions {
             .field("link_key", &self.link_key)
             .field("link_session", &self.link_session)
             .field("collect_pid", &self.collect_pid.is_some())
+            .field("restored_faults", &self.restored_faults)
             .finish()
     }
 }
@@ -109,6 +116,7 @@ impl Default for GatewayOptions {
             link_key: None,
             link_session: drivers::link::SessionId::from_bytes([1; 16]),
             collect_pid: None,
+            restored_faults: crate::safety::FaultSet::EMPTY,
         }
     }
 }
@@ -128,7 +136,8 @@ pub struct Counters {
     pub can_rx_malformed: u64,
     /// Frames that failed a plausibility check.
     pub can_rx_rejected: u64,
-    /// Frames that carried the gateway's own source address (another master, or loopback).
+    /// Frames on the gateway's command PGNs that carried its own source address: another node
+    /// commanding in its name (each trips `foreign_commander`).
     pub can_rx_own_address: u64,
     /// Frames sent.
     pub can_tx: u64,
@@ -246,6 +255,12 @@ pub struct Gateway {
     log_stop: Option<crate::logging::LogState>,
 
     learn_pending: bool,
+    /// Faults restored at construction, logged at the first tick.
+    restored: crate::safety::FaultSet,
+    /// The pending mode request was made before the first tick.
+    startup_request: bool,
+    /// The faults the current reset cleared ([`Gateway::persistent_faults`]).
+    reset_owed: crate::safety::FaultSet,
     counters: Counters,
 }
 
@@ -328,6 +343,17 @@ impl Gateway {
         };
         let estimator = Estimator::new(&cfg.sensors, &cfg.machine, &cfg.safety, &cfg.bus);
         let nan3 = [f64::NAN; 3];
+        // Faults of the previous run (or its unclean end): latched from the start, so the
+        // core comes up `Faulted` and only an operator reset clears them.
+        let mut latch = Latch::default();
+        for f in opts.restored_faults.iter() {
+            latch.trip(0, Trip::new(f, f64::NAN, f64::NAN));
+        }
+        let mode = if opts.restored_faults.is_empty() {
+            Mode::Idle
+        } else {
+            Mode::Faulted
+        };
         Ok(Self {
             busmap,
             clock,
@@ -344,7 +370,7 @@ impl Gateway {
             estimator,
             history: History::new(history_len),
             supervisor: Supervisor::new(cfg),
-            latch: Latch::default(),
+            latch,
             filter: OutputFilter::new(&cfg.safety, period_ns as f64 * 1e-9),
             law,
             law_out: ControlOutput::default(),
@@ -352,7 +378,7 @@ impl Gateway {
             r_y: vec![0.0; 3 * horizon],
             r_yd: vec![0.0; 3 * horizon],
             collector: Collector::new(cfg, opts.collect_pid),
-            mode: Mode::Idle,
+            mode,
             mode_since_ns: 0,
             pending_mode: None,
             pending_goal: None,
@@ -391,7 +417,13 @@ impl Gateway {
             drop_log: [DropLog::default(); 6],
             log_stop: None,
             learn_pending: false,
-            counters: Counters::default(),
+            restored: opts.restored_faults,
+            startup_request: false,
+            reset_owed: crate::safety::FaultSet::EMPTY,
+            counters: Counters {
+                trips: u64::from(opts.restored_faults.bits().count_ones()),
+                ..Counters::default()
+            },
         })
     }
 
@@ -407,6 +439,18 @@ impl Gateway {
     #[must_use]
     pub const fn faults(&self) -> crate::safety::FaultSet {
         self.latch.faults()
+    }
+
+    /// What a restart must come back with ([`crate::persist`]): the latched faults, and
+    /// while reset-to-start is still under way, the faults the reset cleared (they are only
+    /// paid off once the machine is back at the start pose and re-armed).
+    #[must_use]
+    pub fn persistent_faults(&self) -> crate::safety::FaultSet {
+        if self.mode == Mode::ResetToStart {
+            self.latch.faults().union(self.reset_owed)
+        } else {
+            self.latch.faults()
+        }
     }
 
     /// The first trip since the last reset, with its time.
@@ -519,6 +563,7 @@ impl Gateway {
         self.mode_since_ns = now_ns;
         if to != Mode::ResetToStart {
             self.reset = None;
+            self.reset_owed = crate::safety::FaultSet::EMPTY;
         }
         // Nothing of one mode survives into the next: a goal sent before a stop, an idle or a
         // reset does not run on the next `run`, and a held command is never resent in another
@@ -548,6 +593,16 @@ impl Gateway {
             bus,
             frame: *frame,
         }));
+        if self.busmap.is_gateway_command(frame) {
+            // Our source address on a command PGN: SocketCAN never hands a socket its own
+            // frames (`CAN_RAW_RECV_OWN_MSGS` is off, and the in-process buses do not echo),
+            // so another node is commanding the valves or the engine in our name. Checked
+            // before decoding: a malformed or unmapped one is just as foreign.
+            self.counters.can_rx_own_address += 1;
+            let sa = f64::from(self.busmap.config().gateway_address);
+            self.trip(now_ns, Trip::new(Fault::ForeignCommander, sa, sa), out);
+            return;
+        }
         let msg = match self.busmap.classify(frame) {
             Ok(m) => m,
             Err(DecodeError::NotExtended(_)) => {
@@ -586,9 +641,14 @@ impl Gateway {
                 Ok(())
             }
             BusMessage::ValveCommand { .. } | BusMessage::Tsc1(_) | BusMessage::Payload(_) => {
-                // Our own address on the bus: another master, or our frames looped back.
+                // Unreachable in practice: `is_gateway_command` caught these above.
                 self.counters.can_rx_own_address += 1;
-                Ok(())
+                let sa = f64::from(self.busmap.config().gateway_address);
+                Err(crate::estimator::SampleFault {
+                    fault: Fault::ForeignCommander,
+                    value: sa,
+                    limit: sa,
+                })
             }
             BusMessage::Foreign(_) => {
                 self.counters.can_rx_foreign += 1;
@@ -668,6 +728,7 @@ impl Gateway {
                     LinkMessage::Goal(g) => self.goal(now_ns, g),
                     LinkMessage::Mode(m) => {
                         self.pending_mode = Some((m, Origin::Link(r.session), now_ns));
+                        self.startup_request = false;
                     }
                     LinkMessage::Heartbeat { .. } | LinkMessage::Telemetry(_) => {}
                 }
@@ -759,8 +820,19 @@ impl Gateway {
     /// A mode request from the local operator (CLI, task file). Applied at the next tick; a
     /// run or collect request made before every device has been heard from (start-up) waits
     /// for them up to [`REQUEST_WAIT_NS`], then is refused.
+    ///
+    /// A reset requested before the first tick (`gateway run --reset`: the operator at the
+    /// machine clearing faults restored from the previous run) waits for the devices the same
+    /// way; later, a reset that something blocks is rejected at once.
     pub fn request_mode(&mut self, now_ns: u64, request: ModeRequest) {
         self.pending_mode = Some((request, Origin::Local, now_ns));
+        self.startup_request = self.counters.ticks == 0;
+    }
+
+    /// The shell could not persist the latched faults (`safety.state_file`): a restart would
+    /// lose them, so this trips [`Fault::StateFile`].
+    pub fn state_file_failed(&mut self, now_ns: u64, out: &mut Outputs) {
+        self.trip(now_ns, Trip::new(Fault::StateFile, 1.0, 0.0), out);
     }
 
     /// A goal from the local operator. In `Run` it replaces the current goal at the next tick;

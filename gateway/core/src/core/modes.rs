@@ -68,8 +68,6 @@ impl Gateway {
         let moving_ok = self.motion_allowed(now_ns) && (!self.link_enabled || station.is_some());
         match (req, self.mode) {
             (ModeRequest::Reset, _) => {
-                self.record_safety(out, now_ns, SafetyEvent::ResetRequested);
-                let station = self.supervising_station(now_ns, origin);
                 let x = self.supervisor.limits().excess(self.last_estimate.q);
                 let reset = ResetToStart::new(&self.reset_cfg, &self.machine, now_ns, x);
                 let path_blocked = reset
@@ -86,10 +84,21 @@ impl Gateway {
                     // be there to supervise it.
                     (self.link_enabled && station.is_none()).then_some(Fault::LinkLoss)
                 });
+                if blocker.is_some()
+                    && self.startup_request
+                    && now_ns.saturating_sub(t_req) < REQUEST_WAIT_NS
+                {
+                    // Requested before the first tick: wait for the devices (and the station).
+                    self.pending_mode = Some((req, origin, t_req));
+                    return;
+                }
+                self.record_safety(out, now_ns, SafetyEvent::ResetRequested);
                 if let Some(blocking) = blocker {
                     self.record_safety(out, now_ns, SafetyEvent::ResetRejected { blocking });
                     return;
                 }
+                // A reset during reset-to-start keeps what the first one still owes.
+                self.reset_owed = self.persistent_faults();
                 self.latch.clear();
                 self.supervisor.reset();
                 self.failures = 0;

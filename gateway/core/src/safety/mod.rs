@@ -26,13 +26,16 @@
 //! | link age judged on the live wall clock | [`crate::clock::Clock::unix_now_ns`] | `link.max_age_ms`, `max_future_ms` |
 //! | MCAP log stopped (write error, disk full, free-space guard): `LogFailure`, trips to the safe state and re-trips after a reset while logging is down (no motion without a record); non-zero exit of `gateway run` | writer state each tick | `logging.min_free_mb` |
 //! | bus-off | transport event | – |
+//! | latched faults survive a restart | the latched set and the run status in the state file ([`crate::persist`], written atomically with `fsync` on every change); at start a run that did not end cleanly restores `unclean_shutdown`, an unreadable or corrupt file `state_file`, and the core comes up `Faulted` with them (`GatewayOptions::restored_faults`); a failed write trips `state_file`; `[task] file` starts only after a clean exit with nothing latched (tests: `tests/restart.rs`, `gateway/tests/restart.rs`) | `safety.state_file` |
+//! | no second node commanding in our name | any frame on a command PGN (valve command, TSC1, payload) with our source address trips `foreign_commander` (the kernel filter passes them; the socket never receives its own frames) | `bus.gateway_address` |
 //! | output saturation and rate limit | [`OutputFilter`] | `safety.u_max`, `u_rate_max_per_s` |
 //!
 //! Any trip latches in [`Latch`]; the gateway then commands the safe state within the same tick
 //! (every section Block with zero flow, TSC1 released with override off
 //! `safety.tsc1_release_frames` times, then no TSC1). Nothing clears a latched fault except an
 //! operator reset, and a reset only starts reset-to-start ([`reset`]); motion under the
-//! controller needs a further run request.
+//! controller needs a further run request. Not even a restart clears one: the shell persists
+//! the latched set and restores it at start ([`crate::persist`]).
 #![allow(
     clippy::neg_cmp_op_on_partial_ord,
     reason = "`!(x <= limit)` is the NaN-safe form: NaN fails the check"
