@@ -18,7 +18,9 @@
 //! | command freshness | age of the command in the frames | `safety.command_max_age_ms` |
 //! | loop overrun | late ticks in a window | `safety.overrun_tolerance_ms`, `max_overruns`, `overrun_window_ticks` |
 //! | controller output finite and bounded, on time | [`crate::core::Gateway`] | `safety.controller_budget_ms`, `max_controller_failures` |
-//! | remote-link loss | heartbeat age | `safety.link_timeout_ms` |
+//! | remote-link loss | heartbeat age of the station supervising the motion: with the link enabled every motion (run, collect, reset; local or remote) is bound to one station at its start, and only that session's datagrams count; no station, no motion ([`crate::core`] `supervising_station`; tests `tests/mode_changes.rs`) | `safety.link_timeout_ms` |
+//! | nothing crosses a mode change | a pending goal and the held command are cleared on every change; a mode's first ticks block until its own first command (≤ `command_max_age_ms`, then `command_stale`) | `safety.command_max_age_ms` |
+//! | reset path inside the workspace | reset-to-start's nominal path is checked before it starts; a path that leaves the limits after being inside them is rejected ([`reset::ResetToStart::path_violation`]) | `[safety.reset]`, `[workspace]` |
 //! | authenticated link anomalies (replayed, stale, future, superseded session, bad body: passed the tag) | count in a window | `safety.link_rejects_to_trip`, `link_reject_window_ms` |
 //! | unauthenticated link junk (bad tag, malformed, wrong version): counted and dropped, never tripped on by count | rate sustained (`LinkFlood`) | `safety.link_flood_rate_per_s`, `link_flood_sustain_s` |
 //! | link drop records bounded under a flood | one record per reason per second, with its count ([`crate::core::DROP_RECORD_INTERVAL_NS`]) | – |
