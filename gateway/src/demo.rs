@@ -87,7 +87,7 @@ fn baselines(
         let law =
             gateway_core::control::ControlLaw::Pid(gateway_core::control::ControlLaw::pid(&c)?);
         let mut sim = Simulation::new(&c, law, GatewayOptions::default())?;
-        let task = sim.run_task(goal.clone(), settle_s, max_s, &mut |_| {});
+        let task = sim.run_task(*goal, settle_s, max_s, &mut |_| {});
         out.push(Baseline { name, task });
     }
     Ok(out)

@@ -33,7 +33,10 @@ fn demo_log_reads_back_and_replays_bit_for_bit() {
     assert_eq!(same.task.duration_s, r.task.duration_s);
     assert_eq!(same.task.engine_energy_j, r.task.engine_energy_j);
     let table = gateway::demo::table(&r);
-    assert!(table.contains("pid_low") && table.contains("pid_high"), "{table}");
+    assert!(
+        table.contains("pid_low") && table.contains("pid_high"),
+        "{table}"
+    );
 
     // JSON line: the documented keys.
     let j: serde_json::Value = serde_json::from_str(&gateway::demo::json(&r)).unwrap();
