@@ -47,7 +47,7 @@ fn nan_and_out_of_range_name_the_path_and_value() {
 
 #[test]
 fn initial_pose_outside_the_stroke_is_rejected() {
-    let text = shipped().replace("boom_deg = 10.0", "boom_deg = 80.0");
+    let text = shipped().replace("boom_deg = 35.0", "boom_deg = 80.0");
     let t = MachineTables::from_toml_str(&text).unwrap();
     let msg = plant::Physics::new(&t.plant, &t.kinematics)
         .unwrap_err()

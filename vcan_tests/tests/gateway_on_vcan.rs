@@ -1,32 +1,47 @@
 //! The `gateway` and `plant` binaries as separate processes on real SocketCAN (vcan0), driven
-//! by `gateway remote` over the authenticated UDP link on loopback, observed with can-utils:
+//! over the authenticated UDP link on loopback by this test process itself (one station
+//! session for heartbeats and commands, telemetry decoded here), observed with can-utils'
+//! `candump`. The scenario runs twice: with the PID baseline and with the shipped NMPC.
 //!
+//! 0. latency probe: with the plant running, the gateway's tick mechanism (a `timerfd` tick
+//!    at `SCHED_FIFO` 10, [`gateway_core::rt::Ticker`]) and the plant's (a 1 ms tokio interval
+//!    at nice -15) are timed for a few seconds; the wake-up lateness histogram is printed as
+//!    one JSON line, and inside User-Mode Linux the timing overlay merged over the bench
+//!    config is derived from it (natively the bench config runs unchanged);
 //! 1. start-up: the gateway arms (idle, no fault) once the plant's sensors arrive; candump sees
 //!    its valve commands and TSC1 at 50 Hz;
-//! 2. `remote goal` + `remote mode run` over the link: the machine moves towards the goal
-//!    (telemetry from `remote watch --json`);
-//! 3. `cansend` injection of one boom-inclinometer frame with figure of merit "error": the
-//!    gateway latches a fault and the bus carries the safe state within one tick; no resume
-//!    until `remote mode reset`, which re-arms at the start pose;
+//! 2. goal + run over the link: the machine moves towards the goal;
+//! 3. injection of one boom-inclinometer frame with figure of merit "error" (written to vcan0
+//!    from this process): the gateway latches a fault and the bus carries the safe state
+//!    within one tick; no resume until a reset, which re-arms at the start pose;
 //! 4. a bus-off error frame written to vcan0: latched, and the controller's "restarted" error
 //!    frame does not resume motion;
 //! 5. fault injection: SIGKILL the plant while moving: the dead sensors trip the gateway and
 //!    the safe state is on the bus within the sensor timeout plus a tick;
 //! 6. SIGTERM: the gateway's last frames are the safe state, it exits 0, and its MCAP log
-//!    reads back.
+//!    reads back (with the NMPC: its solve times, printed).
 //!
-//! Run through `vcan-runner` (EXCAVATOR_BIN_DIR). Inside User-Mode Linux there is one slow
-//! CPU: every wait has a generous timeout, reaction times are asserted with tolerances and
-//! printed as one JSON line.
+//! No process is launched once the gateway runs (every launch stalls UML's single CPU for
+//! tens of ms): the key, the configs and `check-config` come first, then candump and the
+//! plant, the probe, the gateway; everything after is sockets and signals from this process.
+//!
+//! Run through `vcan-runner` (EXCAVATOR_BIN_DIR). Reaction times are asserted with
+//! tolerances and printed as one JSON line per controller.
 
-use std::io::{BufRead, BufReader, Write as _};
+use std::io::Write as _;
+use std::net::{SocketAddr, UdpSocket};
 use std::path::{Path, PathBuf};
-use std::process::{Child, ChildStdout, Command, Stdio};
-use std::sync::mpsc;
+use std::process::{Child, Command, Stdio};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex, mpsc};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use drivers::inclinometer::{FigureOfMerit, SlopeAxis, SlopeReading};
 use drivers::j1939::Param;
+use drivers::link::{
+    AuthSuite, Direction, Goal, LinkMessage, LinkReceiver, LinkSender, MAX_PACKET_LEN,
+    ModeRequest, OperatingMode, ReceiverLimits,
+};
 use drivers::valve::ValveState;
 use drivers::{BusConfig, BusMap, BusMessage, CanFrame, Inclinometer, Joint};
 
@@ -62,88 +77,335 @@ fn unix_us() -> f64 {
 }
 
 /// The working directory: key, configs, logs.
-fn workdir() -> PathBuf {
-    let d = std::env::temp_dir().join(format!("gw-vcan-{}", std::process::id()));
+fn workdir(tag: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("gw-vcan-{}-{tag}", std::process::id()));
     let _ = std::fs::remove_dir_all(&d);
     std::fs::create_dir_all(&d).unwrap();
     d
 }
 
-/// The machine file for the plant with its initial pose at the gateway's start pose.
-fn plant_config(dir: &Path) -> PathBuf {
-    let text = std::fs::read_to_string(repo().join("configs/excavator-22t.toml")).unwrap();
-    let start = text
-        .lines()
-        .find_map(|l| l.trim().strip_prefix("start_pose_deg = "))
-        .expect("machine.start_pose_deg");
-    let v: Vec<f64> = start
-        .split('#')
-        .next()
-        .unwrap()
-        .trim()
-        .trim_matches(['[', ']'])
-        .split(',')
-        .map(|s| s.trim().parse().unwrap())
-        .collect();
-    let mut out = String::new();
-    let mut in_initial = false;
-    for l in text.lines() {
-        if l.starts_with('[') {
-            in_initial = l.starts_with("[plant.initial]");
-        }
-        let key = l.split('=').next().unwrap_or("").trim();
-        let line = match (in_initial, key) {
-            (true, "swing_deg") => format!("swing_deg = {}", v[0]),
-            (true, "boom_deg") => format!("boom_deg = {}", v[1]),
-            (true, "arm_deg") => format!("arm_deg = {}", v[2]),
-            _ => l.to_string(),
-        };
-        out.push_str(&line);
-        out.push('\n');
-    }
-    let p = dir.join("machine.toml");
-    std::fs::write(&p, out).unwrap();
-    p
-}
-
-/// Timing thresholds for User-Mode Linux, merged over the bench config there only. UML runs
-/// every process on one ptrace-driven CPU whose kernel is not preemptible by priorities: a
-/// process launch (each `gateway remote`, `cansend`) stalls everything for tens of ms, which
-/// the bench thresholds (50 ms sensor timeouts, 10 ms overrun tolerance, 5 samples in a 100 ms
-/// estimator window) rightly call a fault.
-/// Natively (a host with vcan) the test runs with the bench config unchanged.
-const UML_TIMING: &str = "
-[sensors]
-boom_timeout_ms = 300
-arm_timeout_ms = 300
-swing_timeout_ms = 300
-engine_timeout_ms = 1000
-valve_feedback_timeout_ms = 1500
-velocity_window_ms = 300
-acceleration_window_ms = 400
-min_samples = 3
-
-[safety]
-overrun_tolerance_ms = 200
-max_overruns = 20
-swing_speed_mismatch_deg_s = 60.0
-rate_margin = 4.0
-command_max_age_ms = 300
-link_timeout_ms = 2000
-";
-
 fn in_uml() -> bool {
     std::env::var("VCAN_TESTS_IN_UML").is_ok()
 }
 
-/// Sensor timeout in force (ms): the bench's, or UML's.
-fn sensor_timeout_ms() -> f64 {
-    if in_uml() { 300.0 } else { 50.0 }
+/// Lowers (or raises) the calling thread's nice value (Linux: per thread).
+fn set_thread_nice(nice: i32) {
+    // SAFETY: setpriority with who = 0 acts on the calling thread; no pointers.
+    let rc = unsafe { libc::setpriority(libc::PRIO_PROCESS, 0, nice) };
+    assert_eq!(rc, 0, "setpriority({nice}): {}", std::io::Error::last_os_error());
 }
 
-/// The gateway's config: the bench file with this test's key, station address and log dir,
-/// and the PID baseline (deterministic, and independent of whether a trained model ships).
-fn gateway_config(dir: &Path) -> PathBuf {
+// ----- latency probe ---------------------------------------------------------------------
+
+/// Wake-up lateness samples of one periodic mechanism, ns.
+#[derive(Debug, Clone)]
+struct Lateness {
+    name: &'static str,
+    period_ms: f64,
+    sorted_ns: Vec<u64>,
+    /// Wake-ups with their scheduled time, ns (for the overrun replay), gateway probe only.
+    wakes: Vec<(u64, u64)>,
+}
+
+impl Lateness {
+    fn new(name: &'static str, period_ms: f64, mut ns: Vec<u64>, wakes: Vec<(u64, u64)>) -> Self {
+        ns.sort_unstable();
+        Self {
+            name,
+            period_ms,
+            sorted_ns: ns,
+            wakes,
+        }
+    }
+
+    /// The `p` quantile (nearest rank), ms.
+    fn q_ms(&self, p: f64) -> f64 {
+        let n = self.sorted_ns.len();
+        assert!(n > 0, "{}: no samples", self.name);
+        let rank = ((n as f64 * p).ceil() as usize).clamp(1, n);
+        self.sorted_ns[rank - 1] as f64 * 1e-6
+    }
+
+    fn max_ms(&self) -> f64 {
+        self.q_ms(1.0)
+    }
+
+    fn json(&self) -> serde_json::Value {
+        // Bins: [0,0.1) [0.1,0.2) [0.2,0.5) [0.5,1) [1,2) [2,5) [5,10) [10,20) [20,50) [50,∞) ms.
+        let edges = [0.1, 0.2, 0.5, 1.0, 2.0, 5.0, 10.0, 20.0, 50.0, f64::INFINITY];
+        let mut counts = [0u64; 10];
+        for &v in &self.sorted_ns {
+            let ms = v as f64 * 1e-6;
+            let i = edges.iter().position(|e| ms < *e).unwrap_or(9);
+            counts[i] += 1;
+        }
+        serde_json::json!({
+            "mechanism": self.name,
+            "period_ms": self.period_ms,
+            "samples": self.sorted_ns.len(),
+            "p50_ms": self.q_ms(0.5),
+            "p99_ms": self.q_ms(0.99),
+            "p999_ms": self.q_ms(0.999),
+            "max_ms": self.max_ms(),
+            "histogram_ms": {
+                "<0.1": counts[0], "0.1-0.2": counts[1], "0.2-0.5": counts[2], "0.5-1": counts[3],
+                "1-2": counts[4], "2-5": counts[5], "5-10": counts[6], "10-20": counts[7],
+                "20-50": counts[8], ">=50": counts[9],
+            },
+        })
+    }
+}
+
+/// The gateway's tick mechanism: a `timerfd` [`gateway_core::rt::Ticker`] on a current-thread
+/// tokio runtime at `SCHED_FIFO` `prio` (the test starts the gateway with `--rt-priority 10`).
+/// Lateness is taken from the first deadline a wake-up served (a wake-up that also covers
+/// skipped ticks is late by the whole stall).
+fn probe_gateway_ticker(period_ms: u64, secs: f64, prio: i32) -> std::thread::JoinHandle<Lateness> {
+    std::thread::spawn(move || {
+        gateway_core::clock::set_realtime_priority(prio).expect("SCHED_FIFO for the probe");
+        let rt = tokio::runtime::Builder::new_current_thread()
+            .enable_all()
+            .build()
+            .unwrap();
+        let period_ns = period_ms * 1_000_000;
+        let n = (secs * 1000.0 / period_ms as f64) as usize;
+        let (late, wakes) = rt.block_on(async {
+            let mut t = gateway_core::rt::Ticker::new(period_ns).unwrap();
+            let mut late = Vec::with_capacity(n);
+            let mut wakes = Vec::with_capacity(n);
+            for _ in 0..n {
+                let i = t.tick().await.unwrap();
+                let first_due = i.scheduled_ns - i.missed * period_ns;
+                late.push(i.woke_ns.saturating_sub(first_due));
+                wakes.push((i.woke_ns, i.missed));
+            }
+            (late, wakes)
+        });
+        Lateness::new("gateway: timerfd Ticker, SCHED_FIFO 10", period_ms as f64, late, wakes)
+    })
+}
+
+/// The plant's mechanism: a 1 ms `tokio::time::interval` with `MissedTickBehavior::Skip` at
+/// nice -15 (how the test starts the plant).
+fn probe_plant_interval(secs: f64, nice: i32) -> std::thread::JoinHandle<Lateness> {
+    std::thread::spawn(move || {
+        set_thread_nice(nice);
+        let rt = tokio::runtime::Builder::new_current_thread()
+            .enable_all()
+            .build()
+            .unwrap();
+        let late = rt.block_on(async {
+            let mut iv = tokio::time::interval(Duration::from_millis(1));
+            iv.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
+            let end = tokio::time::Instant::now() + Duration::from_secs_f64(secs);
+            let mut late = Vec::with_capacity((secs * 1000.0) as usize + 16);
+            loop {
+                let due = iv.tick().await;
+                let now = tokio::time::Instant::now();
+                late.push(now.saturating_duration_since(due).as_nanos() as u64);
+                if now >= end {
+                    break;
+                }
+            }
+            late
+        });
+        Lateness::new("plant: tokio interval 1 ms, nice -15", 1.0, late, Vec::new())
+    })
+}
+
+/// Both probes at once, for `secs`, while whatever runs now (the plant, candump) loads the CPU.
+fn probe_latency(secs: f64) -> (Lateness, Lateness) {
+    let g = probe_gateway_ticker(20, secs, 10);
+    let p = probe_plant_interval(secs, -15);
+    (g.join().unwrap(), p.join().unwrap())
+}
+
+/// The overruns the supervisor would count (ticks later than period + `tol_ms` after the
+/// previous one, plus each skipped tick) in the worst `window` ticks of the probe.
+fn worst_overruns_in_window(g: &Lateness, tol_ms: f64, window: usize) -> usize {
+    let limit = ((g.period_ms + tol_ms) * 1e6) as u64;
+    let per_tick: Vec<usize> = g
+        .wakes
+        .windows(2)
+        .map(|w| usize::from(w[1].0 - w[0].0 > limit) + w[1].1 as usize)
+        .collect();
+    per_tick
+        .windows(window.min(per_tick.len()).max(1))
+        .map(|w| w.iter().sum())
+        .max()
+        .unwrap_or(0)
+}
+
+/// Rounds `ms` up to a multiple of 10 ms.
+fn ceil10(ms: f64) -> u32 {
+    ((ms / 10.0).ceil() * 10.0) as u32
+}
+
+/// The bench config's timing values (`configs/excavator-22t.toml`), which the overlay widens.
+struct Bench {
+    sensor_timeout_ms: u32,
+    engine_timeout_ms: u32,
+    valve_feedback_timeout_ms: u32,
+    velocity_window_ms: u32,
+    acceleration_window_ms: u32,
+    min_samples: u32,
+    overrun_tolerance_ms: u32,
+    max_overruns: u32,
+    overrun_window_ticks: u32,
+    command_max_age_ms: u32,
+    controller_budget_ms: f64,
+    link_timeout_ms: u32,
+    period_ms: u32,
+    sensor_period_ms: u32,
+}
+
+fn bench() -> Bench {
+    let c = gateway_core::config::GatewayConfig::load(&repo().join("configs/bench-vcan.toml"))
+        .expect("configs/bench-vcan.toml");
+    let p = c.plant.as_ref().expect("[plant]");
+    Bench {
+        sensor_timeout_ms: c.sensors.boom_timeout_ms,
+        engine_timeout_ms: c.sensors.engine_timeout_ms,
+        valve_feedback_timeout_ms: c.sensors.valve_feedback_timeout_ms,
+        velocity_window_ms: c.sensors.velocity_window_ms,
+        acceleration_window_ms: c.sensors.acceleration_window_ms,
+        min_samples: c.sensors.min_samples,
+        overrun_tolerance_ms: c.safety.overrun_tolerance_ms,
+        max_overruns: c.safety.max_overruns,
+        overrun_window_ticks: c.safety.overrun_window_ticks,
+        command_max_age_ms: c.safety.command_max_age_ms,
+        controller_budget_ms: c.safety.controller_budget_ms,
+        link_timeout_ms: c.safety.link_timeout_ms,
+        period_ms: c.machine.period_ms,
+        sensor_period_ms: p.ecus.inclinometer_period_ms,
+    }
+}
+
+/// Heartbeat period of the test's station, ms.
+const HEARTBEAT_MS: u64 = 100;
+
+/// The timing the gateway runs with here: natively the bench config's; inside UML the bench
+/// values widened by what the probe measured. `extra(L) = ceil10(2 × L)`: twice the worst
+/// measured lateness, rounded up to 10 ms (the margin covers stalls the few seconds of probing
+/// did not catch).
+/// - sensor timeouts (and the engine's, the valve feedback's): bench + extra(plant);
+/// - estimator windows: long enough for `min_samples` sensor periods plus extra(plant);
+/// - overrun tolerance: bench + extra(gateway); max overruns: the most the supervisor would
+///   have counted in any window of the probe under that tolerance, plus one, at least bench;
+/// - command age: at least a period + extra(gateway) (a late tick holds the last command);
+/// - controller budget: bench + extra(gateway), at most the period (a solve preempted by
+///   the host is late by what the probe sees);
+/// - link timeout: at least the heartbeat period + extra(plant) (the station is a nice -15
+///   thread like the plant).
+#[derive(Debug, Clone)]
+struct Timing {
+    sensor_timeout_ms: u32,
+    engine_timeout_ms: u32,
+    valve_feedback_timeout_ms: u32,
+    velocity_window_ms: u32,
+    acceleration_window_ms: u32,
+    overrun_tolerance_ms: u32,
+    max_overruns: u32,
+    command_max_age_ms: u32,
+    controller_budget_ms: f64,
+    link_timeout_ms: u32,
+    derived: bool,
+}
+
+impl Timing {
+    fn bench(b: &Bench) -> Self {
+        Self {
+            sensor_timeout_ms: b.sensor_timeout_ms,
+            engine_timeout_ms: b.engine_timeout_ms,
+            valve_feedback_timeout_ms: b.valve_feedback_timeout_ms,
+            velocity_window_ms: b.velocity_window_ms,
+            acceleration_window_ms: b.acceleration_window_ms,
+            overrun_tolerance_ms: b.overrun_tolerance_ms,
+            max_overruns: b.max_overruns,
+            command_max_age_ms: b.command_max_age_ms,
+            controller_budget_ms: b.controller_budget_ms,
+            link_timeout_ms: b.link_timeout_ms,
+            derived: false,
+        }
+    }
+
+    fn derive(b: &Bench, gw: &Lateness, plant: &Lateness) -> Self {
+        let x_gw = ceil10(2.0 * gw.max_ms());
+        let x_pl = ceil10(2.0 * plant.max_ms());
+        let window = (b.min_samples - 1) * b.sensor_period_ms + x_pl;
+        let overrun_tolerance_ms = b.overrun_tolerance_ms + x_gw;
+        let counted = worst_overruns_in_window(
+            gw,
+            f64::from(overrun_tolerance_ms),
+            b.overrun_window_ticks as usize,
+        ) as u32;
+        Self {
+            sensor_timeout_ms: b.sensor_timeout_ms + x_pl,
+            engine_timeout_ms: b.engine_timeout_ms + x_pl,
+            valve_feedback_timeout_ms: b.valve_feedback_timeout_ms + x_pl,
+            velocity_window_ms: b.velocity_window_ms.max(window),
+            acceleration_window_ms: b.acceleration_window_ms.max(window),
+            overrun_tolerance_ms,
+            max_overruns: b.max_overruns.max(counted + 1).min(b.overrun_window_ticks),
+            command_max_age_ms: b.command_max_age_ms.max(b.period_ms + x_gw),
+            controller_budget_ms: (b.controller_budget_ms + f64::from(x_gw))
+                .min(f64::from(b.period_ms)),
+            link_timeout_ms: b.link_timeout_ms.max(HEARTBEAT_MS as u32 + x_pl),
+            derived: true,
+        }
+    }
+
+    /// The TOML merged over the bench config (empty when nothing is widened).
+    fn overlay(&self) -> String {
+        if !self.derived {
+            return String::new();
+        }
+        format!(
+            "\n# Derived at test start from the latency probe of this UML boot (gateway_on_vcan.rs, Timing).\n\
+             [sensors]\nboom_timeout_ms = {st}\narm_timeout_ms = {st}\nswing_timeout_ms = {st}\n\
+             engine_timeout_ms = {}\nvalve_feedback_timeout_ms = {}\nvelocity_window_ms = {}\n\
+             acceleration_window_ms = {}\n\n[safety]\noverrun_tolerance_ms = {}\nmax_overruns = {}\n\
+             command_max_age_ms = {}\ncontroller_budget_ms = {:.1}\nlink_timeout_ms = {}\n",
+            self.engine_timeout_ms,
+            self.valve_feedback_timeout_ms,
+            self.velocity_window_ms,
+            self.acceleration_window_ms,
+            self.overrun_tolerance_ms,
+            self.max_overruns,
+            self.command_max_age_ms,
+            self.controller_budget_ms,
+            self.link_timeout_ms,
+            st = self.sensor_timeout_ms,
+        )
+    }
+
+    fn json(&self) -> serde_json::Value {
+        serde_json::json!({
+            "derived_from_probe": self.derived,
+            "sensor_timeout_ms": self.sensor_timeout_ms,
+            "engine_timeout_ms": self.engine_timeout_ms,
+            "valve_feedback_timeout_ms": self.valve_feedback_timeout_ms,
+            "velocity_window_ms": self.velocity_window_ms,
+            "acceleration_window_ms": self.acceleration_window_ms,
+            "overrun_tolerance_ms": self.overrun_tolerance_ms,
+            "max_overruns": self.max_overruns,
+            "command_max_age_ms": self.command_max_age_ms,
+            "controller_budget_ms": self.controller_budget_ms,
+            "link_timeout_ms": self.link_timeout_ms,
+        })
+    }
+}
+
+// ----- configs ---------------------------------------------------------------------------
+
+/// Gateway link addresses of the test (the config's `listen` and `peer`).
+const GATEWAY_LINK: &str = "127.0.0.1:47100";
+const STATION_LINK: &str = "127.0.0.1:47101";
+
+/// The key file (`gateway keygen`) and the gateway's config: the bench file with this test's
+/// key, station address and log dir, the controller under test, and the timing overlay.
+/// Validated with `check-config` before anything runs.
+fn gateway_config(dir: &Path, controller: &str, timing: &Timing) -> (PathBuf, PathBuf) {
     let key = dir.join("link.key");
     let st = Command::new(bin("gateway"))
         .arg("keygen")
@@ -152,12 +414,12 @@ fn gateway_config(dir: &Path) -> PathBuf {
         .unwrap();
     assert!(st.success(), "gateway keygen");
     let text = format!(
-        "include = \"{}\"\n\n[controller]\nmode = \"pid\"\n\n[link]\nenabled = true\nlisten = \"127.0.0.1:47100\"\npeer = \"127.0.0.1:47101\"\nkey_file = \"{}\"\n\n[logging]\nenabled = true\ndir = \"{}\"\n",
+        "include = \"{}\"\n\n[controller]\nmode = \"{controller}\"\n\n[link]\nenabled = true\nlisten = \"{GATEWAY_LINK}\"\npeer = \"{STATION_LINK}\"\nkey_file = \"{}\"\n\n[logging]\nenabled = true\ndir = \"{}\"\n{}",
         repo().join("configs/bench-vcan.toml").display(),
         key.display(),
-        dir.join("logs").display()
+        dir.join("logs").display(),
+        timing.overlay(),
     );
-    let text = if in_uml() { text + UML_TIMING } else { text };
     let p = dir.join("gateway.toml");
     std::fs::write(&p, text).unwrap();
     let out = Command::new(bin("gateway"))
@@ -171,58 +433,145 @@ fn gateway_config(dir: &Path) -> PathBuf {
         String::from_utf8_lossy(&out.stdout),
         String::from_utf8_lossy(&out.stderr)
     );
-    p
+    (p, key)
 }
 
-fn remote(cfg: &Path, args: &[&str]) {
-    let out = Command::new(bin("gateway"))
-        .args(["remote", "--config"])
-        .arg(cfg)
-        .args(args)
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "gateway remote {args:?}: {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-}
+// ----- the station: link driven from this process ----------------------------------------
 
-/// Telemetry from `gateway remote watch --json`, line by line on a channel.
-struct Watch {
-    _p: Proc,
+/// The remote station inside the test: one link session (random 128-bit id, the keygen'd
+/// key) for heartbeats and commands, so the gateway binds this session as the supervising
+/// station; a heartbeat thread and a telemetry thread at nice -15 (they stand for another
+/// computer, as the plant does).
+struct Station {
+    tx: Arc<Mutex<LinkSender>>,
+    sock: UdpSocket,
+    gateway: SocketAddr,
+    stop: Arc<AtomicBool>,
+    threads: Vec<std::thread::JoinHandle<()>>,
     rx: mpsc::Receiver<serde_json::Value>,
     last: Option<serde_json::Value>,
 }
 
-impl Watch {
-    fn start(cfg: &Path) -> Self {
-        let mut c = Command::new("nice")
-            .args(["-n", "-15"])
-            .arg(bin("gateway"))
-            .args(["remote", "--config"])
-            .arg(cfg)
-            .args(["watch", "--json"])
-            .stdout(Stdio::piped())
-            .spawn()
+fn send_sealed(tx: &Mutex<LinkSender>, sock: &UdpSocket, to: SocketAddr, msg: &LinkMessage) {
+    let mut buf = [0u8; MAX_PACKET_LEN];
+    // Sealed and sent under the lock: sequence numbers go out in order.
+    let tx = &mut *tx.lock().unwrap();
+    let n = tx
+        .seal(msg, gateway_core::clock::unix_now_ns(), &mut buf)
+        .expect("sealing a station datagram");
+    sock.send_to(&buf[..n], to).expect("sending to the gateway");
+}
+
+const fn mode_name(m: OperatingMode) -> &'static str {
+    match m {
+        OperatingMode::Idle => "idle",
+        OperatingMode::Run => "run",
+        OperatingMode::Collect => "collect",
+        OperatingMode::ResetToStart => "reset_to_start",
+        OperatingMode::Stopped => "stopped",
+        OperatingMode::Faulted => "faulted",
+    }
+}
+
+impl Station {
+    fn start(key_file: &Path) -> Self {
+        let key = gateway_core::link::load_key(key_file).expect("the keygen'd key loads");
+        let session = gateway_core::link::random_session().expect("/dev/urandom");
+        let suite = AuthSuite::ChaCha20Poly1305;
+        let tx = Arc::new(Mutex::new(LinkSender::new(
+            &key,
+            suite,
+            Direction::StationToGateway,
+            session,
+        )));
+        let mut rx_link = LinkReceiver::new(
+            &key,
+            suite,
+            Direction::GatewayToStation,
+            ReceiverLimits {
+                max_age_ns: 200_000_000,
+                max_future_ns: 200_000_000,
+            },
+        );
+        let sock = UdpSocket::bind(STATION_LINK).expect("binding the station address");
+        sock.set_read_timeout(Some(Duration::from_millis(100)))
             .unwrap();
-        let out: ChildStdout = c.stdout.take().unwrap();
-        let (tx, rx) = mpsc::channel();
-        std::thread::spawn(move || {
-            for l in BufReader::new(out).lines() {
-                let Ok(l) = l else { break };
-                if let Ok(v) = serde_json::from_str::<serde_json::Value>(&l)
-                    && tx.send(v).is_err()
-                {
-                    break;
+        let gateway: SocketAddr = GATEWAY_LINK.parse().unwrap();
+        let stop = Arc::new(AtomicBool::new(false));
+        let mut threads = Vec::new();
+        {
+            let (tx, sock, stop) = (tx.clone(), sock.try_clone().unwrap(), stop.clone());
+            threads.push(std::thread::spawn(move || {
+                set_thread_nice(-15);
+                let mut counter = 0u32;
+                let mut next = Instant::now();
+                while !stop.load(Ordering::Relaxed) {
+                    counter = counter.wrapping_add(1);
+                    send_sealed(&tx, &sock, gateway, &LinkMessage::Heartbeat { counter });
+                    next += Duration::from_millis(HEARTBEAT_MS);
+                    std::thread::sleep(next.saturating_duration_since(Instant::now()));
                 }
-            }
-        });
+            }));
+        }
+        let (chan, rx) = mpsc::channel();
+        {
+            let (sock, stop) = (sock.try_clone().unwrap(), stop.clone());
+            threads.push(std::thread::spawn(move || {
+                set_thread_nice(-15);
+                let mut buf = [0u8; MAX_PACKET_LEN + 1];
+                while !stop.load(Ordering::Relaxed) {
+                    let Ok((n, _)) = sock.recv_from(&mut buf) else {
+                        continue;
+                    };
+                    let Ok(r) = rx_link.open(&mut buf[..n], gateway_core::clock::unix_now_ns())
+                    else {
+                        continue;
+                    };
+                    let LinkMessage::Telemetry(t) = r.msg else {
+                        continue;
+                    };
+                    let v = serde_json::json!({
+                        "mode": mode_name(t.mode),
+                        "q_rad": t.q_rad,
+                        "qd_rad_s": t.qd_rad_s,
+                        "u": t.u,
+                        "faults": t.faults,
+                        "fault_names": gateway_core::fault::fault_names(t.faults),
+                        "ticks": t.counters[0],
+                        "overruns": t.counters[1],
+                        "goal_id": t.goal_id,
+                        "seq": r.seq,
+                    });
+                    if chan.send(v).is_err() {
+                        break;
+                    }
+                }
+            }));
+        }
         Self {
-            _p: Proc(c, "watch"),
+            tx,
+            sock,
+            gateway,
+            stop,
+            threads,
             rx,
             last: None,
         }
+    }
+
+    fn send(&self, msg: &LinkMessage) {
+        send_sealed(&self.tx, &self.sock, self.gateway, msg);
+    }
+
+    fn mode(&self, m: ModeRequest) {
+        self.send(&LinkMessage::Mode(m));
+    }
+
+    fn goal(&self, goal_id: u32, q_deg: [f64; 3]) {
+        self.send(&LinkMessage::Goal(Goal::Joints {
+            goal_id,
+            q_rad: q_deg.map(|d| d.to_radians() as f32),
+        }));
     }
 
     /// Waits up to `timeout` for telemetry satisfying `pred`; the last one seen on failure.
@@ -249,6 +598,14 @@ impl Watch {
     }
 }
 
+impl Drop for Station {
+    fn drop(&mut self) {
+        self.stop.store(true, Ordering::Relaxed);
+        for t in self.threads.drain(..) {
+            let _ = t.join();
+        }
+    }
+}
 fn mode_is(v: &serde_json::Value, m: &str) -> bool {
     v["mode"] == m
 }
@@ -331,31 +688,62 @@ fn moving_after(cmds: &[(f64, Joint, f64, bool)], from: f64) -> bool {
     cmds.iter().any(|c| c.0 >= from && !c.3 && c.2.abs() > 0.05)
 }
 
-fn cansend(frame: &CanFrame) {
-    let hex: String = frame.data().iter().map(|b| format!("{b:02X}")).collect();
-    let spec = format!("{:08X}#{hex}", frame.id());
-    let st = Command::new("cansend")
-        .args(["vcan0", &spec])
-        .status()
-        .expect("cansend (can-utils)");
-    assert!(st.success(), "cansend {spec}");
+/// Writes `frame` to vcan0 from this process (no `cansend` launch inside the measured window).
+fn send_frame(s: &socketcan::CanSocket, frame: &CanFrame) {
+    use socketcan::{EmbeddedFrame, ExtendedId, Id, Socket, StandardId};
+    let id: Id = if frame.is_extended() {
+        Id::Extended(ExtendedId::new(frame.id()).unwrap())
+    } else {
+        Id::Standard(StandardId::new(frame.id() as u16).unwrap())
+    };
+    let f = socketcan::CanFrame::new(id, frame.data()).unwrap();
+    s.write_frame(&f).expect("writing a frame to vcan0");
 }
 
-fn write_error_frame(bits: u32) {
-    use socketcan::{CanErrorFrame, CanFrame as ScFrame, CanSocket, Socket};
-    let s = CanSocket::open("vcan0").expect("vcan0");
+fn write_error_frame(s: &socketcan::CanSocket, bits: u32) {
+    use socketcan::{CanErrorFrame, CanFrame as ScFrame, Socket};
     let f = CanErrorFrame::new_error(bits, &[0; 8]).unwrap();
     s.write_frame(&ScFrame::Error(f))
         .expect("writing an error frame to vcan0");
 }
 
-#[test]
-fn gateway_and_plant_on_vcan0_driven_by_remote_observed_by_candump() {
-    let dir = workdir();
-    let gw_cfg = gateway_config(&dir);
-    let plant_cfg = plant_config(&dir);
-    let bus = BusMap::new(BusConfig::default()).unwrap();
+fn signal(pid: u32, sig: i32) {
+    // SAFETY: kill(2) with a pid this test started; no pointers.
+    let rc = unsafe { libc::kill(pid as libc::pid_t, sig) };
+    assert_eq!(rc, 0, "kill({pid}, {sig}): {}", std::io::Error::last_os_error());
+}
 
+/// Quantiles (nearest rank) of `v`, which is sorted here.
+fn quantiles(v: &mut [f64]) -> serde_json::Value {
+    if v.is_empty() {
+        return serde_json::Value::Null;
+    }
+    v.sort_by(f64::total_cmp);
+    let q = |p: f64| v[((v.len() as f64 * p).ceil() as usize).clamp(1, v.len()) - 1];
+    serde_json::json!({"n": v.len(), "p50": q(0.5), "p99": q(0.99), "p999": q(0.999), "max": q(1.0)})
+}
+
+/// What the MCAP log says about the controller: `/nmpc` solve times and outcomes.
+fn controller_stats(log: &Path) -> serde_json::Value {
+    let mut r = gateway_core::logging::reader::LogReader::open(log).unwrap();
+    let mut solve_ms = Vec::new();
+    let mut outcomes = std::collections::BTreeMap::<String, u64>::new();
+    while let Some(Ok(m)) = r.next_message() {
+        if m.topic == "/nmpc" {
+            if let Some(s) = m.body["solve_ms"].as_f64() {
+                solve_ms.push(s);
+            }
+            let o = m.body["outcome"].as_str().unwrap_or("?").to_string();
+            *outcomes.entry(o).or_default() += 1;
+        }
+    }
+    serde_json::json!({"solve_ms": quantiles(&mut solve_ms), "outcomes": outcomes})
+}
+
+/// Starts `candump` and the plant, the processes that stand for the bus analyser and the
+/// machine. The plant reads the shipped machine file as a bench user's would: it starts at
+/// the start pose, inside the workspace.
+fn start_bus(dir: &Path) -> (Proc, Proc, PathBuf) {
     let dump_path = dir.join("candump.log");
     let dump_file = std::fs::File::create(&dump_path).unwrap();
     let candump = Proc(
@@ -367,20 +755,54 @@ fn gateway_and_plant_on_vcan0_driven_by_remote_observed_by_candump() {
         "candump",
     );
     // The plant stands in for the machine's ECUs, which never wait for a busy computer: it
-    // runs at nice -15, so the launches of `gateway remote` on UML's single slow CPU cannot
-    // starve its sensors into a (correct, but unwanted here) sensor-timeout trip. Not
-    // SCHED_FIFO: its 2 kHz physics under UML would then starve the gateway's loop instead.
-    let mut plant = Proc(
+    // runs at nice -15, so the rest of UML's single CPU cannot starve its sensors into a
+    // (correct, but unwanted here) sensor-timeout trip. Not SCHED_FIFO: its 1 kHz loop under
+    // UML would then starve the gateway's loop instead.
+    let plant = Proc(
         Command::new("nice")
             .args(["-n", "-15"])
             .arg(bin("plant"))
             .arg("--config")
-            .arg(&plant_cfg)
+            .arg(repo().join("configs/excavator-22t.toml"))
             .args(["--can", "vcan0"])
             .spawn()
             .unwrap(),
         "plant",
     );
+    (candump, plant, dump_path)
+}
+
+/// The whole scenario with `controller` ("pid" or "nmpc").
+fn scenario(controller: &str) {
+    let dir = workdir(controller);
+    let bus = BusMap::new(BusConfig::default()).unwrap();
+    let b = bench();
+    let (candump, mut plant, dump_path) = start_bus(&dir);
+    // The sockets this process writes with, opened before anything is measured.
+    let can = {
+        use socketcan::Socket;
+        socketcan::CanSocket::open("vcan0").expect("vcan0")
+    };
+
+    // 0. Latency probe with the plant running, and the timing derived from it.
+    std::thread::sleep(Duration::from_millis(500));
+    let (lat_gw, lat_plant) = probe_latency(8.0);
+    let timing = if in_uml() {
+        Timing::derive(&b, &lat_gw, &lat_plant)
+    } else {
+        Timing::bench(&b)
+    };
+    println!(
+        "{}",
+        serde_json::json!({
+            "test": "gateway_on_vcan", "controller": controller, "in_uml": in_uml(),
+            "latency_probe": [lat_gw.json(), lat_plant.json()],
+            "timing": timing.json(),
+        })
+    );
+    let (gw_cfg, key) = gateway_config(&dir, controller, &timing);
+    println!("gateway config:\n{}", std::fs::read_to_string(&gw_cfg).unwrap());
+
     let gw_log = std::fs::File::create(dir.join("gateway.stderr")).unwrap();
     let mut gateway = Proc(
         Command::new(bin("gateway"))
@@ -394,46 +816,34 @@ fn gateway_and_plant_on_vcan0_driven_by_remote_observed_by_candump() {
             .unwrap(),
         "gateway",
     );
-    // The station's heartbeat at the plant's niceness too: it stands for another computer.
-    let _beat = Proc(
-        Command::new("nice")
-            .args(["-n", "-15"])
-            .arg(bin("gateway"))
-            .args(["remote", "--config"])
-            .arg(&gw_cfg)
-            .args(["heartbeat", "--hz", "10"])
-            .stderr(Stdio::null())
-            .spawn()
-            .unwrap(),
-        "heartbeat",
-    );
-    let mut watch = Watch::start(&gw_cfg);
+    let mut station = Station::start(&key);
     let stderr = || std::fs::read_to_string(dir.join("gateway.stderr")).unwrap_or_default();
 
-    // 1. Armed at the start pose.
+    // 1. Armed at the start pose: the plant starts there.
     let t_armed = Instant::now();
-    std::thread::sleep(Duration::from_secs(1));
+    let v = station.until(Duration::from_secs(20), "mode idle and no fault", |v| {
+        mode_is(v, "idle") && v["faults"] == 0
+    });
     if let Some(st) = gateway.0.try_wait().unwrap() {
         panic!("gateway exited at start ({st}):\n{}", stderr());
     }
-    let v = watch.until(Duration::from_secs(20), "mode idle and no fault", |v| {
-        mode_is(v, "idle") && v["faults"] == 0
-    });
     println!("armed after {:.1} s: {v}", t_armed.elapsed().as_secs_f64());
 
     // 2. Goal + run over the link.
-    remote(&gw_cfg, &["goal", "15", "35", "-100", "--id", "7"]);
-    remote(&gw_cfg, &["mode", "run"]);
-    let v = watch.until(Duration::from_secs(10), "mode run, goal 7", |v| {
+    station.goal(7, [15.0, 35.0, -100.0]);
+    station.mode(ModeRequest::Run);
+    let v = station.until(Duration::from_secs(10), "mode run, goal 7", |v| {
         mode_is(v, "run") && v["goal_id"] == 7
     });
     println!("running: {v}");
-    let v = watch.until(Duration::from_secs(20), "swing above 5°", |v| {
+    let v = station.until(Duration::from_secs(20), "swing above 5°", |v| {
         v["q_rad"][0].as_f64().unwrap_or(0.0).to_degrees() > 5.0
+            || !mode_is(v, "run")
     });
+    assert!(mode_is(&v, "run"), "the run stopped before the swing moved: {v}");
     println!("moving: {v}");
 
-    // 3. One boom inclinometer frame with FOM "error", sent with cansend.
+    // 3. One boom inclinometer frame with FOM "error", written to vcan0.
     let mut bad = SlopeReading::new(0.6, 0.0, 10.0);
     bad.pitch = SlopeAxis {
         value: Param::Valid(0.6),
@@ -441,8 +851,8 @@ fn gateway_and_plant_on_vcan0_driven_by_remote_observed_by_candump() {
     };
     let bad_frame = bus.encode_slope(Inclinometer::Boom, &bad);
     let t_inject = unix_us();
-    cansend(&bad_frame);
-    let v = watch.until(Duration::from_secs(5), "mode faulted", |v| {
+    send_frame(&can, &bad_frame);
+    let v = station.until(Duration::from_secs(5), "mode faulted", |v| {
         mode_is(v, "faulted")
     });
     let names = faults(&v);
@@ -453,37 +863,42 @@ fn gateway_and_plant_on_vcan0_driven_by_remote_observed_by_candump() {
     println!("after injection: {names:?}");
     // Stays latched without a reset.
     std::thread::sleep(Duration::from_secs(1));
-    remote(&gw_cfg, &["mode", "run"]);
+    station.mode(ModeRequest::Run);
     std::thread::sleep(Duration::from_millis(500));
-    let v = watch.until(Duration::from_secs(3), "still faulted", |v| {
+    let v = station.until(Duration::from_secs(3), "still faulted", |v| {
         mode_is(v, "faulted")
     });
     assert!(
         mode_is(&v, "faulted"),
         "run request while faulted must be refused"
     );
-    remote(&gw_cfg, &["mode", "reset"]);
-    let v = watch.until(Duration::from_secs(60), "re-armed idle after reset", |v| {
+    station.mode(ModeRequest::Reset);
+    let v = station.until(Duration::from_secs(60), "re-armed idle after reset", |v| {
         mode_is(v, "idle") && v["faults"] == 0
     });
     println!("re-armed: {v}");
     let t_rearmed = unix_us();
 
-    // 4. Bus-off error frame, then "restarted": latched, no resume.
-    remote(&gw_cfg, &["goal", "-10", "35", "-100", "--id", "8"]);
-    remote(&gw_cfg, &["mode", "run"]);
-    watch.until(Duration::from_secs(10), "mode run, goal 8", |v| {
+    // 4. Bus-off error frame, then "restarted": latched, no resume. The first run after the
+    // reset moves (the first tick of a mode never trips command_stale).
+    station.goal(8, [-10.0, 35.0, -100.0]);
+    station.mode(ModeRequest::Run);
+    station.until(Duration::from_secs(10), "mode run, goal 8", |v| {
         mode_is(v, "run") && v["goal_id"] == 8
     });
+    let v = station.until(Duration::from_secs(20), "swing below -2°", |v| {
+        v["q_rad"][0].as_f64().unwrap_or(0.0).to_degrees() < -2.0 || !mode_is(v, "run")
+    });
+    assert!(mode_is(&v, "run"), "the run after the reset stopped: {v}");
     let t_busoff = unix_us();
-    write_error_frame(0x040); // CAN_ERR_BUSOFF
-    let v = watch.until(Duration::from_secs(5), "faulted with bus_off", |v| {
+    write_error_frame(&can, 0x040); // CAN_ERR_BUSOFF
+    let v = station.until(Duration::from_secs(5), "faulted with bus_off", |v| {
         mode_is(v, "faulted") && faults(v).iter().any(|n| n == "bus_off")
     });
     println!("bus-off: {v}");
-    write_error_frame(0x100); // CAN_ERR_RESTARTED
+    write_error_frame(&can, 0x100); // CAN_ERR_RESTARTED
     std::thread::sleep(Duration::from_secs(1));
-    let v = watch.until(
+    let v = station.until(
         Duration::from_secs(3),
         "still faulted after restart",
         |_| true,
@@ -493,26 +908,27 @@ fn gateway_and_plant_on_vcan0_driven_by_remote_observed_by_candump() {
         "a controller restart must not resume motion: {v}"
     );
     let t_after_restart = unix_us();
-    remote(&gw_cfg, &["mode", "reset"]);
-    watch.until(
+    station.mode(ModeRequest::Reset);
+    station.until(
         Duration::from_secs(60),
         "re-armed idle after the bus-off reset",
         |v| mode_is(v, "idle") && v["faults"] == 0,
     );
 
     // 5. Moving, then SIGKILL the plant: its sensors die.
-    remote(&gw_cfg, &["goal", "20", "35", "-100", "--id", "9"]);
-    remote(&gw_cfg, &["mode", "run"]);
-    watch.until(Duration::from_secs(10), "mode run, goal 9", |v| {
+    station.goal(9, [20.0, 35.0, -100.0]);
+    station.mode(ModeRequest::Run);
+    station.until(Duration::from_secs(10), "mode run, goal 9", |v| {
         mode_is(v, "run") && v["goal_id"] == 9
     });
-    watch.until(Duration::from_secs(20), "swing moving", |v| {
-        v["qd_rad_s"][0].as_f64().unwrap_or(0.0).abs() > 0.02
+    let v = station.until(Duration::from_secs(20), "swing moving", |v| {
+        v["qd_rad_s"][0].as_f64().unwrap_or(0.0).abs() > 0.02 || !mode_is(v, "run")
     });
+    assert!(mode_is(&v, "run"), "the run stopped before the swing moved: {v}");
     let t_kill = unix_us();
     plant.0.kill().unwrap();
     let _ = plant.0.wait();
-    let v = watch.until(
+    let v = station.until(
         Duration::from_secs(5),
         "faulted after the plant died",
         |v| mode_is(v, "faulted"),
@@ -522,14 +938,7 @@ fn gateway_and_plant_on_vcan0_driven_by_remote_observed_by_candump() {
     println!("plant killed: {names:?}");
 
     // 6. SIGTERM: safe state, exit 0, counters, log.
-    let t_term = unix_us();
-    assert!(
-        Command::new("kill")
-            .args(["-TERM", &gateway.0.id().to_string()])
-            .status()
-            .unwrap()
-            .success()
-    );
+    signal(gateway.0.id(), libc::SIGTERM);
     let end = Instant::now() + Duration::from_secs(10);
     let status = loop {
         if let Some(s) = gateway.0.try_wait().unwrap() {
@@ -547,9 +956,11 @@ fn gateway_and_plant_on_vcan0_driven_by_remote_observed_by_candump() {
         "gateway exit {status}; stderr:\n{}",
         stderr()
     );
+    drop(station);
     let mut summary = String::new();
     let _ = std::io::Read::read_to_string(gateway.0.stdout.as_mut().unwrap(), &mut summary);
     assert!(summary.contains("safe_state_frames_at_exit"), "{summary}");
+    println!("gateway summary:\n{summary}");
     std::thread::sleep(Duration::from_millis(300));
     drop(candump);
 
@@ -571,8 +982,7 @@ fn gateway_and_plant_on_vcan0_driven_by_remote_observed_by_candump() {
     assert!(tsc1 > 0, "candump saw no TSC1");
     // Reaction times, measured on candump's kernel timestamps.
     let react = |from: f64| safe_state_after(&cmds, from).map(|t| (t - from) * 1e-3);
-    // From the injected frame itself as candump saw it (cansend's own start-up is not the
-    // gateway's reaction time).
+    // From the injected frame itself as candump saw it.
     let t_bad = dump
         .iter()
         .find(|(t, f)| *t >= t_inject && f == &bad_frame)
@@ -581,7 +991,7 @@ fn gateway_and_plant_on_vcan0_driven_by_remote_observed_by_candump() {
     let r_inject = react(t_bad).expect("safe state after the injected frame");
     let r_busoff = react(t_busoff).expect("safe state after bus-off");
     let r_kill = react(t_kill).expect("safe state after the plant died");
-    // One tick (20 ms) after the event, plus process start-up of cansend and UML slowness.
+    // One tick (20 ms) after the event, plus UML slowness.
     assert!(
         r_inject < 150.0,
         "safe state {r_inject:.1} ms after the bad frame"
@@ -591,7 +1001,7 @@ fn gateway_and_plant_on_vcan0_driven_by_remote_observed_by_candump() {
         "safe state {r_busoff:.1} ms after bus-off"
     );
     // Sensor timeout + one tick, plus UML slowness.
-    let kill_limit = sensor_timeout_ms() + 20.0 + 130.0;
+    let kill_limit = f64::from(timing.sensor_timeout_ms) + 20.0 + 130.0;
     assert!(
         r_kill < kill_limit,
         "safe state {r_kill:.1} ms after the plant died (limit {kill_limit} ms)"
@@ -613,9 +1023,8 @@ fn gateway_and_plant_on_vcan0_driven_by_remote_observed_by_candump() {
         last_boom.3 && last_boom.0 >= t_kill,
         "last boom command is not Block"
     );
-    let _ = t_term;
 
-    // The MCAP log reads back, with ticks.
+    // The MCAP log reads back, with ticks; the controller's solve times.
     let logs: Vec<_> = std::fs::read_dir(dir.join("logs"))
         .unwrap()
         .flatten()
@@ -631,14 +1040,43 @@ fn gateway_and_plant_on_vcan0_driven_by_remote_observed_by_candump() {
         .filter_map(Result::ok)
         .count();
     assert!(ticks > 500, "{ticks} ticks in the log");
+    let ctl = controller_stats(log);
+    if controller == "nmpc" {
+        assert!(
+            ctl["solve_ms"]["n"].as_u64().unwrap_or(0) > 50,
+            "no NMPC steps in the log: {ctl}"
+        );
+    }
+    let jitter = summary
+        .lines()
+        .find(|l| l.contains("tick_jitter_us"))
+        .map(|l| l.split_whitespace().skip(2).collect::<Vec<_>>().join(" "))
+        .unwrap_or_default();
 
     let kernel = std::fs::read_to_string("/proc/sys/kernel/osrelease").unwrap_or_default();
     let mut o = std::io::stdout();
     let _ = writeln!(
         o,
-        "{{\"test\":\"gateway_on_vcan\",\"kernel\":\"{}\",\"in_uml\":{},\"valve_hz\":{hz:.1},\"safe_state_ms_after_bad_frame\":{r_inject:.1},\"safe_state_ms_after_bus_off\":{r_busoff:.1},\"safe_state_ms_after_plant_kill\":{r_kill:.1},\"log_ticks\":{ticks}}}",
-        kernel.trim(),
-        in_uml()
+        "{}",
+        serde_json::json!({
+            "test": "gateway_on_vcan", "controller": controller, "kernel": kernel.trim(),
+            "in_uml": in_uml(), "valve_hz": (hz * 10.0).round() / 10.0,
+            "safe_state_ms_after_bad_frame": (r_inject * 10.0).round() / 10.0,
+            "safe_state_ms_after_bus_off": (r_busoff * 10.0).round() / 10.0,
+            "safe_state_ms_after_plant_kill": (r_kill * 10.0).round() / 10.0,
+            "log_ticks": ticks, "controller_log": ctl,
+            "gateway_tick_jitter_us_p50_p99_max": jitter,
+        })
     );
     let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn pid_gateway_and_plant_on_vcan0_driven_over_the_link_observed_by_candump() {
+    scenario("pid");
+}
+
+#[test]
+fn nmpc_gateway_and_plant_on_vcan0_driven_over_the_link_observed_by_candump() {
+    scenario("nmpc");
 }

@@ -221,3 +221,25 @@ fn swing_limits_beyond_half_a_turn_need_a_multi_turn_encoder() {
     );
     parse(&wide.replacen(single, "turns = \"multi\"", 1)).unwrap();
 }
+
+/// The bench flow (`plant --config configs/excavator-22t.toml` next to `gateway run`) starts
+/// the simulated machine where the gateway can arm: inside the workspace and the joint
+/// limits, at the start pose (issue 13 finding 12: it started outside, and the first thing a
+/// new user saw was a latched `workspace` trip).
+#[test]
+fn shipped_plant_starts_at_the_start_pose_inside_the_workspace() {
+    for f in ["excavator-22t.toml", "bench-vcan.toml"] {
+        let c = GatewayConfig::load(&configs().join(f)).unwrap();
+        let p = c.plant.as_ref().expect("[plant]");
+        let initial = [p.initial.swing_deg, p.initial.boom_deg, p.initial.arm_deg];
+        assert_eq!(initial, c.machine.start_pose_deg, "{f}: [plant.initial]");
+        let q = initial.map(f64::to_radians);
+        let ws = crate::config::limits::Workspace::new(&c.workspace, &c.kinematics);
+        assert_eq!(ws.violation(q), None, "{f}: plant starts outside the workspace");
+        assert_eq!(
+            crate::config::limits::joint_violation(&c.machine, q),
+            None,
+            "{f}: plant starts outside the joint limits"
+        );
+    }
+}
