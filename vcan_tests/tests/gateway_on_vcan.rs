@@ -413,9 +413,14 @@ fn gateway_config(dir: &Path, controller: &str, timing: &Timing) -> (PathBuf, Pa
         .status()
         .unwrap();
     assert!(st.success(), "gateway keygen");
+    // Relative paths resolve against the file that holds them: this one is in `dir`, so the
+    // shipped model is named absolutely.
+    let models = repo().join("configs/models");
     let text = format!(
-        "include = \"{}\"\n\n[controller]\nmode = \"{controller}\"\n\n[link]\nenabled = true\nlisten = \"{GATEWAY_LINK}\"\npeer = \"{STATION_LINK}\"\nkey_file = \"{}\"\n\n[logging]\nenabled = true\ndir = \"{}\"\n{}",
+        "include = \"{}\"\n\n[controller]\nmode = \"{controller}\"\n\n[controller.model]\nweights_path = \"{}\"\nmetadata_path = \"{}\"\n\n[link]\nenabled = true\nlisten = \"{GATEWAY_LINK}\"\npeer = \"{STATION_LINK}\"\nkey_file = \"{}\"\n\n[logging]\nenabled = true\ndir = \"{}\"\n{}",
         repo().join("configs/bench-vcan.toml").display(),
+        models.join("ssmp.safetensors").display(),
+        models.join("ssmp.json").display(),
         key.display(),
         dir.join("logs").display(),
         timing.overlay(),
@@ -450,6 +455,8 @@ struct Station {
     threads: Vec<std::thread::JoinHandle<()>>,
     rx: mpsc::Receiver<serde_json::Value>,
     last: Option<serde_json::Value>,
+    /// The gateway's stderr file, shown when telemetry does not come.
+    gateway_stderr: Option<PathBuf>,
 }
 
 fn send_sealed(tx: &Mutex<LinkSender>, sock: &UdpSocket, to: SocketAddr, msg: &LinkMessage) {
@@ -556,6 +563,7 @@ impl Station {
             threads,
             rx,
             last: None,
+            gateway_stderr: None,
         }
     }
 
@@ -591,9 +599,16 @@ impl Station {
                 }
             }
         }
+        let stderr = self
+            .gateway_stderr
+            .as_ref()
+            .and_then(|p| std::fs::read_to_string(p).ok())
+            .unwrap_or_default();
+        let tail: Vec<&str> = stderr.lines().rev().take(30).collect();
         panic!(
-            "no telemetry with {what} within {timeout:?}; last: {:?}",
-            self.last
+            "no telemetry with {what} within {timeout:?}; last: {:?}\ngateway stderr (last lines, newest first):\n{}",
+            self.last,
+            tail.join("\n")
         );
     }
 }
@@ -817,6 +832,7 @@ fn scenario(controller: &str) {
         "gateway",
     );
     let mut station = Station::start(&key);
+    station.gateway_stderr = Some(dir.join("gateway.stderr"));
     let stderr = || std::fs::read_to_string(dir.join("gateway.stderr")).unwrap_or_default();
 
     // 1. Armed at the start pose: the plant starts there.
