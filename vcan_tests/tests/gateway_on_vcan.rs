@@ -39,8 +39,8 @@ use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 use drivers::inclinometer::{FigureOfMerit, SlopeAxis, SlopeReading};
 use drivers::j1939::Param;
 use drivers::link::{
-    AuthSuite, Direction, Goal, LinkMessage, LinkReceiver, LinkSender, MAX_PACKET_LEN,
-    ModeRequest, OperatingMode, ReceiverLimits,
+    AuthSuite, Direction, Goal, LinkMessage, LinkReceiver, LinkSender, MAX_PACKET_LEN, ModeRequest,
+    OperatingMode, ReceiverLimits,
 };
 use drivers::valve::ValveState;
 use drivers::{BusConfig, BusMap, BusMessage, CanFrame, Inclinometer, Joint};
@@ -92,7 +92,12 @@ fn in_uml() -> bool {
 fn set_thread_nice(nice: i32) {
     // SAFETY: setpriority with who = 0 acts on the calling thread; no pointers.
     let rc = unsafe { libc::setpriority(libc::PRIO_PROCESS, 0, nice) };
-    assert_eq!(rc, 0, "setpriority({nice}): {}", std::io::Error::last_os_error());
+    assert_eq!(
+        rc,
+        0,
+        "setpriority({nice}): {}",
+        std::io::Error::last_os_error()
+    );
 }
 
 // ----- latency probe ---------------------------------------------------------------------
@@ -132,7 +137,18 @@ impl Lateness {
 
     fn json(&self) -> serde_json::Value {
         // Bins: [0,0.1) [0.1,0.2) [0.2,0.5) [0.5,1) [1,2) [2,5) [5,10) [10,20) [20,50) [50,∞) ms.
-        let edges = [0.1, 0.2, 0.5, 1.0, 2.0, 5.0, 10.0, 20.0, 50.0, f64::INFINITY];
+        let edges = [
+            0.1,
+            0.2,
+            0.5,
+            1.0,
+            2.0,
+            5.0,
+            10.0,
+            20.0,
+            50.0,
+            f64::INFINITY,
+        ];
         let mut counts = [0u64; 10];
         for &v in &self.sorted_ns {
             let ms = v as f64 * 1e-6;
@@ -181,7 +197,12 @@ fn probe_gateway_ticker(period_ms: u64, secs: f64, prio: i32) -> std::thread::Jo
             }
             (late, wakes)
         });
-        Lateness::new("gateway: timerfd Ticker, SCHED_FIFO 10", period_ms as f64, late, wakes)
+        Lateness::new(
+            "gateway: timerfd Ticker, SCHED_FIFO 10",
+            period_ms as f64,
+            late,
+            wakes,
+        )
     })
 }
 
@@ -209,7 +230,12 @@ fn probe_plant_interval(secs: f64, nice: i32) -> std::thread::JoinHandle<Latenes
             }
             late
         });
-        Lateness::new("plant: tokio interval 1 ms, nice -15", 1.0, late, Vec::new())
+        Lateness::new(
+            "plant: tokio interval 1 ms, nice -15",
+            1.0,
+            late,
+            Vec::new(),
+        )
     })
 }
 
@@ -284,17 +310,24 @@ fn bench() -> Bench {
 /// Heartbeat period of the test's station, ms.
 const HEARTBEAT_MS: u64 = 100;
 
+/// Seconds of latency probing before each gateway start.
+const PROBE_S: f64 = 10.0;
+
+/// Margin over the probe's worst lateness. The host is shared (other builds), and its load
+/// changes over a run: in one boot a 95 ms plant stall came after a probe whose maximum was
+/// 16 ms, and tripped a 90 ms sensor timeout derived with a margin of 2.
+const MARGIN: f64 = 4.0;
+
 /// The timing the gateway runs with here: natively the bench config's; inside UML the bench
-/// values widened by what the probe measured. `extra(L) = ceil10(2 × L)`: twice the worst
-/// measured lateness, rounded up to 10 ms (the margin covers stalls the few seconds of probing
-/// did not catch).
+/// values widened by what the probe measured. `extra(L) = ceil10(MARGIN × L)`: the worst
+/// measured lateness times the margin, rounded up to 10 ms.
 /// - sensor timeouts (and the engine's, the valve feedback's): bench + extra(plant);
 /// - estimator windows: long enough for `min_samples` sensor periods plus extra(plant);
 /// - overrun tolerance: bench + extra(gateway); max overruns: the most the supervisor would
 ///   have counted in any window of the probe under that tolerance, plus one, at least bench;
 /// - command age: at least a period + extra(gateway) (a late tick holds the last command);
-/// - controller budget: bench + extra(gateway), at most the period (a solve preempted by
-///   the host is late by what the probe sees);
+/// - controller budget: unchanged (the NMPC's solve times measured in UML, printed at the
+///   end, are far below it);
 /// - link timeout: at least the heartbeat period + extra(plant) (the station is a nice -15
 ///   thread like the plant).
 #[derive(Debug, Clone)]
@@ -330,8 +363,8 @@ impl Timing {
     }
 
     fn derive(b: &Bench, gw: &Lateness, plant: &Lateness) -> Self {
-        let x_gw = ceil10(2.0 * gw.max_ms());
-        let x_pl = ceil10(2.0 * plant.max_ms());
+        let x_gw = ceil10(MARGIN * gw.max_ms());
+        let x_pl = ceil10(MARGIN * plant.max_ms());
         let window = (b.min_samples - 1) * b.sensor_period_ms + x_pl;
         let overrun_tolerance_ms = b.overrun_tolerance_ms + x_gw;
         let counted = worst_overruns_in_window(
@@ -348,8 +381,7 @@ impl Timing {
             overrun_tolerance_ms,
             max_overruns: b.max_overruns.max(counted + 1).min(b.overrun_window_ticks),
             command_max_age_ms: b.command_max_age_ms.max(b.period_ms + x_gw),
-            controller_budget_ms: (b.controller_budget_ms + f64::from(x_gw))
-                .min(f64::from(b.period_ms)),
+            controller_budget_ms: b.controller_budget_ms,
             link_timeout_ms: b.link_timeout_ms.max(HEARTBEAT_MS as u32 + x_pl),
             derived: true,
         }
@@ -365,7 +397,7 @@ impl Timing {
              [sensors]\nboom_timeout_ms = {st}\narm_timeout_ms = {st}\nswing_timeout_ms = {st}\n\
              engine_timeout_ms = {}\nvalve_feedback_timeout_ms = {}\nvelocity_window_ms = {}\n\
              acceleration_window_ms = {}\n\n[safety]\noverrun_tolerance_ms = {}\nmax_overruns = {}\n\
-             command_max_age_ms = {}\ncontroller_budget_ms = {:.1}\nlink_timeout_ms = {}\n",
+             command_max_age_ms = {}\nlink_timeout_ms = {}\n",
             self.engine_timeout_ms,
             self.valve_feedback_timeout_ms,
             self.velocity_window_ms,
@@ -373,7 +405,6 @@ impl Timing {
             self.overrun_tolerance_ms,
             self.max_overruns,
             self.command_max_age_ms,
-            self.controller_budget_ms,
             self.link_timeout_ms,
             st = self.sensor_timeout_ms,
         )
@@ -725,7 +756,12 @@ fn write_error_frame(s: &socketcan::CanSocket, bits: u32) {
 fn signal(pid: u32, sig: i32) {
     // SAFETY: kill(2) with a pid this test started; no pointers.
     let rc = unsafe { libc::kill(pid as libc::pid_t, sig) };
-    assert_eq!(rc, 0, "kill({pid}, {sig}): {}", std::io::Error::last_os_error());
+    assert_eq!(
+        rc,
+        0,
+        "kill({pid}, {sig}): {}",
+        std::io::Error::last_os_error()
+    );
 }
 
 /// Quantiles (nearest rank) of `v`, which is sorted here.
@@ -801,7 +837,7 @@ fn scenario(controller: &str) {
 
     // 0. Latency probe with the plant running, and the timing derived from it.
     std::thread::sleep(Duration::from_millis(500));
-    let (lat_gw, lat_plant) = probe_latency(8.0);
+    let (lat_gw, lat_plant) = probe_latency(PROBE_S);
     let timing = if in_uml() {
         Timing::derive(&b, &lat_gw, &lat_plant)
     } else {
@@ -816,7 +852,10 @@ fn scenario(controller: &str) {
         })
     );
     let (gw_cfg, key) = gateway_config(&dir, controller, &timing);
-    println!("gateway config:\n{}", std::fs::read_to_string(&gw_cfg).unwrap());
+    println!(
+        "gateway config:\n{}",
+        std::fs::read_to_string(&gw_cfg).unwrap()
+    );
 
     let gw_log = std::fs::File::create(dir.join("gateway.stderr")).unwrap();
     let mut gateway = Proc(
@@ -844,6 +883,13 @@ fn scenario(controller: &str) {
         panic!("gateway exited at start ({st}):\n{}", stderr());
     }
     println!("armed after {:.1} s: {v}", t_armed.elapsed().as_secs_f64());
+    // The NMPC needs h + 1 = 21 consecutive ticks of history before its first step (a run
+    // requested earlier fails its first steps: HistoryNotReady counts as a controller
+    // failure); give every controller the same second.
+    let v = station.until(Duration::from_secs(10), "50 ticks", |v| {
+        v["ticks"].as_u64().unwrap_or(0) >= 50
+    });
+    assert!(v["faults"] == 0, "{v}");
 
     // 2. Goal + run over the link.
     station.goal(7, [15.0, 35.0, -100.0]);
@@ -853,10 +899,12 @@ fn scenario(controller: &str) {
     });
     println!("running: {v}");
     let v = station.until(Duration::from_secs(20), "swing above 5°", |v| {
-        v["q_rad"][0].as_f64().unwrap_or(0.0).to_degrees() > 5.0
-            || !mode_is(v, "run")
+        v["q_rad"][0].as_f64().unwrap_or(0.0).to_degrees() > 5.0 || !mode_is(v, "run")
     });
-    assert!(mode_is(&v, "run"), "the run stopped before the swing moved: {v}");
+    assert!(
+        mode_is(&v, "run"),
+        "the run stopped before the swing moved: {v}"
+    );
     println!("moving: {v}");
 
     // 3. One boom inclinometer frame with FOM "error", written to vcan0.
@@ -940,7 +988,10 @@ fn scenario(controller: &str) {
     let v = station.until(Duration::from_secs(20), "swing moving", |v| {
         v["qd_rad_s"][0].as_f64().unwrap_or(0.0).abs() > 0.02 || !mode_is(v, "run")
     });
-    assert!(mode_is(&v, "run"), "the run stopped before the swing moved: {v}");
+    assert!(
+        mode_is(&v, "run"),
+        "the run stopped before the swing moved: {v}"
+    );
     let t_kill = unix_us();
     plant.0.kill().unwrap();
     let _ = plant.0.wait();
@@ -1063,6 +1114,28 @@ fn scenario(controller: &str) {
             "no NMPC steps in the log: {ctl}"
         );
     }
+    // What the overlay had to cover, as it happened: the largest gap between two boom
+    // inclinometer frames on the bus from the probe to the plant's kill (kernel timestamps;
+    // sensor timeouts), and the gateway's own tick jitter (its summary; overrun tolerance).
+    let boom_t: Vec<f64> = dump
+        .iter()
+        .filter(|(t, f)| {
+            *t < t_kill
+                && *f != bad_frame
+                && matches!(
+                    bus.classify(f),
+                    Ok(BusMessage::Slope {
+                        sensor: Inclinometer::Boom,
+                        ..
+                    })
+                )
+        })
+        .map(|(t, _)| *t)
+        .collect();
+    let boom_gap_max_ms = boom_t
+        .windows(2)
+        .map(|w| (w[1] - w[0]) * 1e-3)
+        .fold(0.0, f64::max);
     let jitter = summary
         .lines()
         .find(|l| l.contains("tick_jitter_us"))
@@ -1082,6 +1155,8 @@ fn scenario(controller: &str) {
             "safe_state_ms_after_plant_kill": (r_kill * 10.0).round() / 10.0,
             "log_ticks": ticks, "controller_log": ctl,
             "gateway_tick_jitter_us_p50_p99_max": jitter,
+            "boom_frame_gap_max_ms": (boom_gap_max_ms * 10.0).round() / 10.0,
+            "timing": timing.json(),
         })
     );
     let _ = std::fs::remove_dir_all(&dir);
