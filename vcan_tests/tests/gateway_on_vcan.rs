@@ -126,7 +126,9 @@ impl Lateness {
     /// The `p` quantile (nearest rank), ms.
     fn q_ms(&self, p: f64) -> f64 {
         let n = self.sorted_ns.len();
-        assert!(n > 0, "{}: no samples", self.name);
+        if n == 0 {
+            return f64::NAN;
+        }
         let rank = ((n as f64 * p).ceil() as usize).clamp(1, n);
         self.sorted_ns[rank - 1] as f64 * 1e-6
     }
@@ -173,23 +175,35 @@ impl Lateness {
 }
 
 /// The gateway's tick mechanism: a `timerfd` [`gateway_core::rt::Ticker`] on a current-thread
-/// tokio runtime at `SCHED_FIFO` `prio` (the test starts the gateway with `--rt-priority 10`).
-/// Lateness is taken from the first deadline a wake-up served (a wake-up that also covers
-/// skipped ticks is late by the whole stall).
-fn probe_gateway_ticker(period_ms: u64, secs: f64, prio: i32) -> std::thread::JoinHandle<Lateness> {
+/// tokio runtime, at `SCHED_FIFO` `prio` (the test starts the gateway with `--rt-priority 10`)
+/// or at nice `nice`, for `max_ticks` ticks or until `stop`. Lateness is taken from the first
+/// deadline a wake-up served (a wake-up that also covers skipped ticks is late by the whole
+/// stall).
+fn ticker_thread(
+    name: &'static str,
+    period_ms: u64,
+    prio: Option<i32>,
+    nice: Option<i32>,
+    max_ticks: usize,
+    stop: Arc<AtomicBool>,
+) -> std::thread::JoinHandle<Lateness> {
     std::thread::spawn(move || {
-        gateway_core::clock::set_realtime_priority(prio).expect("SCHED_FIFO for the probe");
+        if let Some(p) = prio {
+            gateway_core::clock::set_realtime_priority(p).expect("SCHED_FIFO for the probe");
+        }
+        if let Some(n) = nice {
+            set_thread_nice(n);
+        }
         let rt = tokio::runtime::Builder::new_current_thread()
             .enable_all()
             .build()
             .unwrap();
         let period_ns = period_ms * 1_000_000;
-        let n = (secs * 1000.0 / period_ms as f64) as usize;
         let (late, wakes) = rt.block_on(async {
             let mut t = gateway_core::rt::Ticker::new(period_ns).unwrap();
-            let mut late = Vec::with_capacity(n);
-            let mut wakes = Vec::with_capacity(n);
-            for _ in 0..n {
+            let mut late = Vec::with_capacity(max_ticks.min(100_000));
+            let mut wakes = Vec::with_capacity(max_ticks.min(100_000));
+            while late.len() < max_ticks && !stop.load(Ordering::Relaxed) {
                 let i = t.tick().await.unwrap();
                 let first_due = i.scheduled_ns - i.missed * period_ns;
                 late.push(i.woke_ns.saturating_sub(first_due));
@@ -197,13 +211,57 @@ fn probe_gateway_ticker(period_ms: u64, secs: f64, prio: i32) -> std::thread::Jo
             }
             (late, wakes)
         });
-        Lateness::new(
-            "gateway: timerfd Ticker, SCHED_FIFO 10",
-            period_ms as f64,
-            late,
-            wakes,
-        )
+        Lateness::new(name, period_ms as f64, late, wakes)
     })
+}
+
+fn probe_gateway_ticker(period_ms: u64, secs: f64, prio: i32) -> std::thread::JoinHandle<Lateness> {
+    ticker_thread(
+        "gateway: timerfd Ticker, SCHED_FIFO 10",
+        period_ms,
+        Some(prio),
+        None,
+        (secs * 1000.0 / period_ms as f64) as usize,
+        Arc::new(AtomicBool::new(false)),
+    )
+}
+
+/// Cheap probes that run through a whole scenario (50 and 100 wake-ups a second), to tell a
+/// failure that follows a stall beyond what the overlay covers from one that does not.
+struct Monitor {
+    stop: Arc<AtomicBool>,
+    gw: std::thread::JoinHandle<Lateness>,
+    plant: std::thread::JoinHandle<Lateness>,
+}
+
+impl Monitor {
+    fn start() -> Self {
+        let stop = Arc::new(AtomicBool::new(false));
+        Self {
+            gw: ticker_thread(
+                "monitor: timerfd Ticker 20 ms, SCHED_FIFO 10",
+                20,
+                Some(10),
+                None,
+                usize::MAX,
+                stop.clone(),
+            ),
+            plant: ticker_thread(
+                "monitor: timerfd Ticker 10 ms, nice -15",
+                10,
+                None,
+                Some(-15),
+                usize::MAX,
+                stop.clone(),
+            ),
+            stop,
+        }
+    }
+
+    fn stop(self) -> (Lateness, Lateness) {
+        self.stop.store(true, Ordering::Relaxed);
+        (self.gw.join().unwrap(), self.plant.join().unwrap())
+    }
 }
 
 /// The plant's mechanism: a 1 ms `tokio::time::interval` with `MissedTickBehavior::Skip` at
@@ -342,6 +400,9 @@ struct Timing {
     command_max_age_ms: u32,
     controller_budget_ms: f64,
     link_timeout_ms: u32,
+    /// Lateness of the gateway's loop and of the plant the overlay absorbs (ms).
+    covered_gw_ms: f64,
+    covered_plant_ms: f64,
     derived: bool,
 }
 
@@ -358,6 +419,8 @@ impl Timing {
             command_max_age_ms: b.command_max_age_ms,
             controller_budget_ms: b.controller_budget_ms,
             link_timeout_ms: b.link_timeout_ms,
+            covered_gw_ms: f64::INFINITY,
+            covered_plant_ms: f64::INFINITY,
             derived: false,
         }
     }
@@ -383,6 +446,8 @@ impl Timing {
             command_max_age_ms: b.command_max_age_ms.max(b.period_ms + x_gw),
             controller_budget_ms: b.controller_budget_ms,
             link_timeout_ms: b.link_timeout_ms.max(HEARTBEAT_MS as u32 + x_pl),
+            covered_gw_ms: f64::from(x_gw),
+            covered_plant_ms: f64::from(x_pl),
             derived: true,
         }
     }
@@ -423,6 +488,7 @@ impl Timing {
             "command_max_age_ms": self.command_max_age_ms,
             "controller_budget_ms": self.controller_budget_ms,
             "link_timeout_ms": self.link_timeout_ms,
+            "covers_lateness_ms": {"gateway": self.covered_gw_ms, "plant": self.covered_plant_ms},
         })
     }
 }
@@ -798,8 +864,10 @@ fn start_bus(dir: &Path) -> (Proc, Proc, PathBuf) {
     let dump_path = dir.join("candump.log");
     let dump_file = std::fs::File::create(&dump_path).unwrap();
     let candump = Proc(
-        Command::new("candump")
-            .args(["-L", "vcan0"])
+        // At the plant's niceness, with a 4 MiB receive buffer: starved at nice 0 under UML it
+        // lost 40 % of the gateway's frames (vcan drops what a full socket cannot take).
+        Command::new("nice")
+            .args(["-n", "-15", "candump", "-r", "4194304", "-L", "vcan0"])
             .stdout(dump_file)
             .spawn()
             .expect("candump (can-utils)"),
@@ -823,9 +891,11 @@ fn start_bus(dir: &Path) -> (Proc, Proc, PathBuf) {
     (candump, plant, dump_path)
 }
 
-/// The whole scenario with `controller` ("pid" or "nmpc").
-fn scenario(controller: &str) {
-    let dir = workdir(controller);
+/// The whole scenario with `controller` ("pid" or "nmpc"), attempt `attempt`. `false` when it
+/// failed after the monitor saw a stall beyond what the derived overlay covers (UML only; the
+/// failure is printed, and the caller tries again with a fresh probe).
+fn scenario(controller: &str, attempt: u32) -> bool {
+    let dir = workdir(&format!("{controller}-{attempt}"));
     let bus = BusMap::new(BusConfig::default()).unwrap();
     let b = bench();
     let (candump, mut plant, dump_path) = start_bus(&dir);
@@ -851,323 +921,365 @@ fn scenario(controller: &str) {
             "timing": timing.json(),
         })
     );
-    let (gw_cfg, key) = gateway_config(&dir, controller, &timing);
-    println!(
-        "gateway config:\n{}",
-        std::fs::read_to_string(&gw_cfg).unwrap()
-    );
+    let monitor = Monitor::start();
+    let result = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+        let (gw_cfg, key) = gateway_config(&dir, controller, &timing);
+        println!(
+            "gateway config:\n{}",
+            std::fs::read_to_string(&gw_cfg).unwrap()
+        );
 
-    let gw_log = std::fs::File::create(dir.join("gateway.stderr")).unwrap();
-    let mut gateway = Proc(
-        Command::new(bin("gateway"))
-            .args(["run", "--config"])
-            .arg(&gw_cfg)
-            .args(["--rt-priority", "10"])
-            .env("RUST_LOG", "info")
-            .stderr(gw_log)
-            .stdout(Stdio::piped())
-            .spawn()
-            .unwrap(),
-        "gateway",
-    );
-    let mut station = Station::start(&key);
-    station.gateway_stderr = Some(dir.join("gateway.stderr"));
-    let stderr = || std::fs::read_to_string(dir.join("gateway.stderr")).unwrap_or_default();
+        let gw_log = std::fs::File::create(dir.join("gateway.stderr")).unwrap();
+        let mut gateway = Proc(
+            Command::new(bin("gateway"))
+                .args(["run", "--config"])
+                .arg(&gw_cfg)
+                .args(["--rt-priority", "10"])
+                .env("RUST_LOG", "info")
+                .stderr(gw_log)
+                .stdout(Stdio::piped())
+                .spawn()
+                .unwrap(),
+            "gateway",
+        );
+        let mut station = Station::start(&key);
+        station.gateway_stderr = Some(dir.join("gateway.stderr"));
+        let stderr = || std::fs::read_to_string(dir.join("gateway.stderr")).unwrap_or_default();
 
-    // 1. Armed at the start pose: the plant starts there.
-    let t_armed = Instant::now();
-    let v = station.until(Duration::from_secs(20), "mode idle and no fault", |v| {
-        mode_is(v, "idle") && v["faults"] == 0
-    });
-    if let Some(st) = gateway.0.try_wait().unwrap() {
-        panic!("gateway exited at start ({st}):\n{}", stderr());
-    }
-    println!("armed after {:.1} s: {v}", t_armed.elapsed().as_secs_f64());
-    // The NMPC needs h + 1 = 21 consecutive ticks of history before its first step (a run
-    // requested earlier fails its first steps: HistoryNotReady counts as a controller
-    // failure); give every controller the same second.
-    let v = station.until(Duration::from_secs(10), "50 ticks", |v| {
-        v["ticks"].as_u64().unwrap_or(0) >= 50
-    });
-    assert!(v["faults"] == 0, "{v}");
-
-    // 2. Goal + run over the link.
-    station.goal(7, [15.0, 35.0, -100.0]);
-    station.mode(ModeRequest::Run);
-    let v = station.until(Duration::from_secs(10), "mode run, goal 7", |v| {
-        mode_is(v, "run") && v["goal_id"] == 7
-    });
-    println!("running: {v}");
-    let v = station.until(Duration::from_secs(20), "swing above 5°", |v| {
-        v["q_rad"][0].as_f64().unwrap_or(0.0).to_degrees() > 5.0 || !mode_is(v, "run")
-    });
-    assert!(
-        mode_is(&v, "run"),
-        "the run stopped before the swing moved: {v}"
-    );
-    println!("moving: {v}");
-
-    // 3. One boom inclinometer frame with FOM "error", written to vcan0.
-    let mut bad = SlopeReading::new(0.6, 0.0, 10.0);
-    bad.pitch = SlopeAxis {
-        value: Param::Valid(0.6),
-        fom: FigureOfMerit::Error,
-    };
-    let bad_frame = bus.encode_slope(Inclinometer::Boom, &bad);
-    let t_inject = unix_us();
-    send_frame(&can, &bad_frame);
-    let v = station.until(Duration::from_secs(5), "mode faulted", |v| {
-        mode_is(v, "faulted")
-    });
-    let names = faults(&v);
-    assert!(
-        names.iter().any(|n| n.starts_with("boom_sensor")),
-        "expected a boom sensor fault: {names:?}"
-    );
-    println!("after injection: {names:?}");
-    // Stays latched without a reset.
-    std::thread::sleep(Duration::from_secs(1));
-    station.mode(ModeRequest::Run);
-    std::thread::sleep(Duration::from_millis(500));
-    let v = station.until(Duration::from_secs(3), "still faulted", |v| {
-        mode_is(v, "faulted")
-    });
-    assert!(
-        mode_is(&v, "faulted"),
-        "run request while faulted must be refused"
-    );
-    station.mode(ModeRequest::Reset);
-    let v = station.until(Duration::from_secs(60), "re-armed idle after reset", |v| {
-        mode_is(v, "idle") && v["faults"] == 0
-    });
-    println!("re-armed: {v}");
-    let t_rearmed = unix_us();
-
-    // 4. Bus-off error frame, then "restarted": latched, no resume. The first run after the
-    // reset moves (the first tick of a mode never trips command_stale).
-    station.goal(8, [-10.0, 35.0, -100.0]);
-    station.mode(ModeRequest::Run);
-    station.until(Duration::from_secs(10), "mode run, goal 8", |v| {
-        mode_is(v, "run") && v["goal_id"] == 8
-    });
-    let v = station.until(Duration::from_secs(20), "swing below -2°", |v| {
-        v["q_rad"][0].as_f64().unwrap_or(0.0).to_degrees() < -2.0 || !mode_is(v, "run")
-    });
-    assert!(mode_is(&v, "run"), "the run after the reset stopped: {v}");
-    let t_busoff = unix_us();
-    write_error_frame(&can, 0x040); // CAN_ERR_BUSOFF
-    let v = station.until(Duration::from_secs(5), "faulted with bus_off", |v| {
-        mode_is(v, "faulted") && faults(v).iter().any(|n| n == "bus_off")
-    });
-    println!("bus-off: {v}");
-    write_error_frame(&can, 0x100); // CAN_ERR_RESTARTED
-    std::thread::sleep(Duration::from_secs(1));
-    let v = station.until(
-        Duration::from_secs(3),
-        "still faulted after restart",
-        |_| true,
-    );
-    assert!(
-        mode_is(&v, "faulted"),
-        "a controller restart must not resume motion: {v}"
-    );
-    let t_after_restart = unix_us();
-    station.mode(ModeRequest::Reset);
-    station.until(
-        Duration::from_secs(60),
-        "re-armed idle after the bus-off reset",
-        |v| mode_is(v, "idle") && v["faults"] == 0,
-    );
-
-    // 5. Moving, then SIGKILL the plant: its sensors die.
-    station.goal(9, [20.0, 35.0, -100.0]);
-    station.mode(ModeRequest::Run);
-    station.until(Duration::from_secs(10), "mode run, goal 9", |v| {
-        mode_is(v, "run") && v["goal_id"] == 9
-    });
-    let v = station.until(Duration::from_secs(20), "swing moving", |v| {
-        v["qd_rad_s"][0].as_f64().unwrap_or(0.0).abs() > 0.02 || !mode_is(v, "run")
-    });
-    assert!(
-        mode_is(&v, "run"),
-        "the run stopped before the swing moved: {v}"
-    );
-    let t_kill = unix_us();
-    plant.0.kill().unwrap();
-    let _ = plant.0.wait();
-    let v = station.until(
-        Duration::from_secs(5),
-        "faulted after the plant died",
-        |v| mode_is(v, "faulted"),
-    );
-    let names = faults(&v);
-    assert!(names.iter().any(|n| n.ends_with("_timeout")), "{names:?}");
-    println!("plant killed: {names:?}");
-
-    // 6. SIGTERM: safe state, exit 0, counters, log.
-    signal(gateway.0.id(), libc::SIGTERM);
-    let end = Instant::now() + Duration::from_secs(10);
-    let status = loop {
-        if let Some(s) = gateway.0.try_wait().unwrap() {
-            break s;
+        // 1. Armed at the start pose: the plant starts there.
+        let t_armed = Instant::now();
+        let v = station.until(Duration::from_secs(20), "mode idle and no fault", |v| {
+            mode_is(v, "idle") && v["faults"] == 0
+        });
+        if let Some(st) = gateway.0.try_wait().unwrap() {
+            panic!("gateway exited at start ({st}):\n{}", stderr());
         }
+        println!("armed after {:.1} s: {v}", t_armed.elapsed().as_secs_f64());
+        // The NMPC needs h + 1 = 21 consecutive ticks of history before its first step (a run
+        // requested earlier fails its first steps: HistoryNotReady counts as a controller
+        // failure); give every controller the same second.
+        let v = station.until(Duration::from_secs(10), "50 ticks", |v| {
+            v["ticks"].as_u64().unwrap_or(0) >= 50
+        });
+        assert!(v["faults"] == 0, "{v}");
+
+        // 2. Goal + run over the link.
+        station.goal(7, [15.0, 35.0, -100.0]);
+        station.mode(ModeRequest::Run);
+        let v = station.until(Duration::from_secs(10), "mode run, goal 7", |v| {
+            mode_is(v, "run") && v["goal_id"] == 7
+        });
+        println!("running: {v}");
+        let v = station.until(Duration::from_secs(20), "swing above 5°", |v| {
+            v["q_rad"][0].as_f64().unwrap_or(0.0).to_degrees() > 5.0 || !mode_is(v, "run")
+        });
         assert!(
-            Instant::now() < end,
-            "gateway ignored SIGTERM; stderr:\n{}",
+            mode_is(&v, "run"),
+            "the run stopped before the swing moved: {v}"
+        );
+        println!("moving: {v}");
+
+        // 3. One boom inclinometer frame with FOM "error", written to vcan0.
+        let mut bad = SlopeReading::new(0.6, 0.0, 10.0);
+        bad.pitch = SlopeAxis {
+            value: Param::Valid(0.6),
+            fom: FigureOfMerit::Error,
+        };
+        let bad_frame = bus.encode_slope(Inclinometer::Boom, &bad);
+        let t_inject = unix_us();
+        send_frame(&can, &bad_frame);
+        let v = station.until(Duration::from_secs(5), "mode faulted", |v| {
+            mode_is(v, "faulted")
+        });
+        let names = faults(&v);
+        assert!(
+            names.iter().any(|n| n.starts_with("boom_sensor")),
+            "expected a boom sensor fault: {names:?}"
+        );
+        println!("after injection: {names:?}");
+        // Stays latched without a reset.
+        std::thread::sleep(Duration::from_secs(1));
+        station.mode(ModeRequest::Run);
+        std::thread::sleep(Duration::from_millis(500));
+        let v = station.until(Duration::from_secs(3), "still faulted", |v| {
+            mode_is(v, "faulted")
+        });
+        assert!(
+            mode_is(&v, "faulted"),
+            "run request while faulted must be refused"
+        );
+        station.mode(ModeRequest::Reset);
+        let v = station.until(Duration::from_secs(60), "re-armed idle after reset", |v| {
+            mode_is(v, "idle") && v["faults"] == 0
+        });
+        println!("re-armed: {v}");
+        let t_rearmed = unix_us();
+
+        // 4. Bus-off error frame, then "restarted": latched, no resume. The first run after the
+        // reset moves (the first tick of a mode never trips command_stale).
+        station.goal(8, [-10.0, 35.0, -100.0]);
+        station.mode(ModeRequest::Run);
+        station.until(Duration::from_secs(10), "mode run, goal 8", |v| {
+            mode_is(v, "run") && v["goal_id"] == 8
+        });
+        let v = station.until(Duration::from_secs(20), "swing below -2°", |v| {
+            v["q_rad"][0].as_f64().unwrap_or(0.0).to_degrees() < -2.0 || !mode_is(v, "run")
+        });
+        assert!(mode_is(&v, "run"), "the run after the reset stopped: {v}");
+        let t_busoff = unix_us();
+        write_error_frame(&can, 0x040); // CAN_ERR_BUSOFF
+        let v = station.until(Duration::from_secs(5), "faulted with bus_off", |v| {
+            mode_is(v, "faulted") && faults(v).iter().any(|n| n == "bus_off")
+        });
+        println!("bus-off: {v}");
+        write_error_frame(&can, 0x100); // CAN_ERR_RESTARTED
+        std::thread::sleep(Duration::from_secs(1));
+        let v = station.until(
+            Duration::from_secs(3),
+            "still faulted after restart",
+            |_| true,
+        );
+        assert!(
+            mode_is(&v, "faulted"),
+            "a controller restart must not resume motion: {v}"
+        );
+        let t_after_restart = unix_us();
+        station.mode(ModeRequest::Reset);
+        station.until(
+            Duration::from_secs(60),
+            "re-armed idle after the bus-off reset",
+            |v| mode_is(v, "idle") && v["faults"] == 0,
+        );
+
+        // 5. Moving, then SIGKILL the plant: its sensors die.
+        station.goal(9, [20.0, 35.0, -100.0]);
+        station.mode(ModeRequest::Run);
+        station.until(Duration::from_secs(10), "mode run, goal 9", |v| {
+            mode_is(v, "run") && v["goal_id"] == 9
+        });
+        let v = station.until(Duration::from_secs(20), "swing moving", |v| {
+            v["qd_rad_s"][0].as_f64().unwrap_or(0.0).abs() > 0.02 || !mode_is(v, "run")
+        });
+        assert!(
+            mode_is(&v, "run"),
+            "the run stopped before the swing moved: {v}"
+        );
+        let t_kill = unix_us();
+        plant.0.kill().unwrap();
+        let _ = plant.0.wait();
+        let v = station.until(
+            Duration::from_secs(5),
+            "faulted after the plant died",
+            |v| mode_is(v, "faulted"),
+        );
+        let names = faults(&v);
+        assert!(names.iter().any(|n| n.ends_with("_timeout")), "{names:?}");
+        println!("plant killed: {names:?}");
+
+        // 6. SIGTERM: safe state, exit 0, counters, log.
+        signal(gateway.0.id(), libc::SIGTERM);
+        let end = Instant::now() + Duration::from_secs(10);
+        let status = loop {
+            if let Some(s) = gateway.0.try_wait().unwrap() {
+                break s;
+            }
+            assert!(
+                Instant::now() < end,
+                "gateway ignored SIGTERM; stderr:\n{}",
+                stderr()
+            );
+            std::thread::sleep(Duration::from_millis(50));
+        };
+        assert!(
+            status.success(),
+            "gateway exit {status}; stderr:\n{}",
             stderr()
         );
-        std::thread::sleep(Duration::from_millis(50));
-    };
-    assert!(
-        status.success(),
-        "gateway exit {status}; stderr:\n{}",
-        stderr()
-    );
-    drop(station);
-    let mut summary = String::new();
-    let _ = std::io::Read::read_to_string(gateway.0.stdout.as_mut().unwrap(), &mut summary);
-    assert!(summary.contains("safe_state_frames_at_exit"), "{summary}");
-    println!("gateway summary:\n{summary}");
-    std::thread::sleep(Duration::from_millis(300));
-    drop(candump);
+        drop(station);
+        let mut summary = String::new();
+        let _ = std::io::Read::read_to_string(gateway.0.stdout.as_mut().unwrap(), &mut summary);
+        assert!(summary.contains("safe_state_frames_at_exit"), "{summary}");
+        println!("gateway summary:\n{summary}");
+        std::thread::sleep(Duration::from_millis(300));
+        drop(candump);
 
-    let dump = parse_candump(&std::fs::read_to_string(&dump_path).unwrap());
-    let cmds = valve_commands(&bus, &dump);
-    assert!(!cmds.is_empty(), "candump saw no valve command");
-    // Rates while armed (between re-arm and the bus-off run): 50 Hz per section.
-    let armed: Vec<_> = cmds
-        .iter()
-        .filter(|c| c.1 == Joint::Boom && c.0 > t_rearmed && c.0 < t_busoff)
-        .collect();
-    let span_s = (armed.last().unwrap().0 - armed.first().unwrap().0) * 1e-6;
-    let hz = (armed.len() - 1) as f64 / span_s;
-    assert!((40.0..=60.0).contains(&hz), "boom commands at {hz:.1} Hz");
-    let tsc1 = dump
-        .iter()
-        .filter(|(_, f)| matches!(bus.classify(f), Ok(BusMessage::Tsc1(_))))
-        .count();
-    assert!(tsc1 > 0, "candump saw no TSC1");
-    // Reaction times, measured on candump's kernel timestamps.
-    let react = |from: f64| safe_state_after(&cmds, from).map(|t| (t - from) * 1e-3);
-    // From the injected frame itself as candump saw it.
-    let t_bad = dump
-        .iter()
-        .find(|(t, f)| *t >= t_inject && f == &bad_frame)
-        .map(|(t, _)| *t)
-        .expect("candump saw the injected frame");
-    let r_inject = react(t_bad).expect("safe state after the injected frame");
-    let r_busoff = react(t_busoff).expect("safe state after bus-off");
-    let r_kill = react(t_kill).expect("safe state after the plant died");
-    // One tick (20 ms) after the event, plus UML slowness.
-    assert!(
-        r_inject < 150.0,
-        "safe state {r_inject:.1} ms after the bad frame"
-    );
-    assert!(
-        r_busoff < 150.0,
-        "safe state {r_busoff:.1} ms after bus-off"
-    );
-    // Sensor timeout + one tick, plus UML slowness.
-    let kill_limit = f64::from(timing.sensor_timeout_ms) + 20.0 + 130.0;
-    assert!(
-        r_kill < kill_limit,
-        "safe state {r_kill:.1} ms after the plant died (limit {kill_limit} ms)"
-    );
-    assert!(
-        moving_after(&cmds, t_rearmed),
-        "no valve opened after the re-arm (goal 8)"
-    );
-    let resumed_after_restart = cmds
-        .iter()
-        .any(|c| c.0 > t_busoff + r_busoff * 1e3 + 1.0 && c.0 < t_after_restart && !c.3);
-    assert!(
-        !resumed_after_restart,
-        "a valve opened between bus-off and the operator reset"
-    );
-    // The last frames before exit are the safe state.
-    let last_boom = cmds.iter().rev().find(|c| c.1 == Joint::Boom).unwrap();
-    assert!(
-        last_boom.3 && last_boom.0 >= t_kill,
-        "last boom command is not Block"
-    );
-
-    // The MCAP log reads back, with ticks; the controller's solve times.
-    let logs: Vec<_> = std::fs::read_dir(dir.join("logs"))
-        .unwrap()
-        .flatten()
-        .map(|e| e.path())
-        .collect();
-    let log = logs
-        .iter()
-        .find(|p| p.extension().is_some_and(|e| e == "mcap"))
-        .expect("an MCAP log");
-    let ticks = gateway_core::logging::reader::LogReader::open(log)
-        .unwrap()
-        .ticks()
-        .filter_map(Result::ok)
-        .count();
-    assert!(ticks > 500, "{ticks} ticks in the log");
-    let ctl = controller_stats(log);
-    if controller == "nmpc" {
+        let dump = parse_candump(&std::fs::read_to_string(&dump_path).unwrap());
+        let cmds = valve_commands(&bus, &dump);
+        assert!(!cmds.is_empty(), "candump saw no valve command");
+        // Rates while armed (between re-arm and the bus-off run): 50 Hz per section.
+        let armed: Vec<_> = cmds
+            .iter()
+            .filter(|c| c.1 == Joint::Boom && c.0 > t_rearmed && c.0 < t_busoff)
+            .collect();
+        let span_s = (armed.last().unwrap().0 - armed.first().unwrap().0) * 1e-6;
+        let hz = (armed.len() - 1) as f64 / span_s;
+        assert!((40.0..=60.0).contains(&hz), "boom commands at {hz:.1} Hz");
+        let tsc1 = dump
+            .iter()
+            .filter(|(_, f)| matches!(bus.classify(f), Ok(BusMessage::Tsc1(_))))
+            .count();
+        assert!(tsc1 > 0, "candump saw no TSC1");
+        // Reaction times, measured on candump's kernel timestamps.
+        let react = |from: f64| safe_state_after(&cmds, from).map(|t| (t - from) * 1e-3);
+        // From the injected frame itself as candump saw it.
+        let t_bad = dump
+            .iter()
+            .find(|(t, f)| *t >= t_inject && f == &bad_frame)
+            .map(|(t, _)| *t)
+            .expect("candump saw the injected frame");
+        let r_inject = react(t_bad).expect("safe state after the injected frame");
+        let r_busoff = react(t_busoff).expect("safe state after bus-off");
+        let r_kill = react(t_kill).expect("safe state after the plant died");
+        // One tick (20 ms) after the event, plus UML slowness.
         assert!(
-            ctl["solve_ms"]["n"].as_u64().unwrap_or(0) > 50,
-            "no NMPC steps in the log: {ctl}"
+            r_inject < 150.0,
+            "safe state {r_inject:.1} ms after the bad frame"
         );
-    }
-    // What the overlay had to cover, as it happened: the largest gap between two boom
-    // inclinometer frames on the bus from the probe to the plant's kill (kernel timestamps;
-    // sensor timeouts), and the gateway's own tick jitter (its summary; overrun tolerance).
-    let boom_t: Vec<f64> = dump
-        .iter()
-        .filter(|(t, f)| {
-            *t < t_kill
-                && *f != bad_frame
-                && matches!(
-                    bus.classify(f),
-                    Ok(BusMessage::Slope {
-                        sensor: Inclinometer::Boom,
-                        ..
-                    })
-                )
-        })
-        .map(|(t, _)| *t)
-        .collect();
-    let boom_gap_max_ms = boom_t
-        .windows(2)
-        .map(|w| (w[1] - w[0]) * 1e-3)
-        .fold(0.0, f64::max);
-    let jitter = summary
-        .lines()
-        .find(|l| l.contains("tick_jitter_us"))
-        .map(|l| l.split_whitespace().skip(2).collect::<Vec<_>>().join(" "))
-        .unwrap_or_default();
+        assert!(
+            r_busoff < 150.0,
+            "safe state {r_busoff:.1} ms after bus-off"
+        );
+        // Sensor timeout + one tick, plus UML slowness.
+        let kill_limit = f64::from(timing.sensor_timeout_ms) + 20.0 + 130.0;
+        assert!(
+            r_kill < kill_limit,
+            "safe state {r_kill:.1} ms after the plant died (limit {kill_limit} ms)"
+        );
+        assert!(
+            moving_after(&cmds, t_rearmed),
+            "no valve opened after the re-arm (goal 8)"
+        );
+        let resumed_after_restart = cmds
+            .iter()
+            .any(|c| c.0 > t_busoff + r_busoff * 1e3 + 1.0 && c.0 < t_after_restart && !c.3);
+        assert!(
+            !resumed_after_restart,
+            "a valve opened between bus-off and the operator reset"
+        );
+        // The last frames before exit are the safe state.
+        let last_boom = cmds.iter().rev().find(|c| c.1 == Joint::Boom).unwrap();
+        assert!(
+            last_boom.3 && last_boom.0 >= t_kill,
+            "last boom command is not Block"
+        );
 
-    let kernel = std::fs::read_to_string("/proc/sys/kernel/osrelease").unwrap_or_default();
-    let mut o = std::io::stdout();
-    let _ = writeln!(
-        o,
+        // The MCAP log reads back, with ticks; the controller's solve times.
+        let logs: Vec<_> = std::fs::read_dir(dir.join("logs"))
+            .unwrap()
+            .flatten()
+            .map(|e| e.path())
+            .collect();
+        let log = logs
+            .iter()
+            .find(|p| p.extension().is_some_and(|e| e == "mcap"))
+            .expect("an MCAP log");
+        let ticks = gateway_core::logging::reader::LogReader::open(log)
+            .unwrap()
+            .ticks()
+            .filter_map(Result::ok)
+            .count();
+        assert!(ticks > 500, "{ticks} ticks in the log");
+        let ctl = controller_stats(log);
+        if controller == "nmpc" {
+            assert!(
+                ctl["solve_ms"]["n"].as_u64().unwrap_or(0) > 50,
+                "no NMPC steps in the log: {ctl}"
+            );
+        }
+        // What the overlay had to cover, as it happened: the largest gap between two boom
+        // inclinometer frames on the bus from the probe to the plant's kill (kernel timestamps;
+        // sensor timeouts), and the gateway's own tick jitter (its summary; overrun tolerance).
+        let boom_t: Vec<f64> = dump
+            .iter()
+            .filter(|(t, f)| {
+                *t < t_kill
+                    && *f != bad_frame
+                    && matches!(
+                        bus.classify(f),
+                        Ok(BusMessage::Slope {
+                            sensor: Inclinometer::Boom,
+                            ..
+                        })
+                    )
+            })
+            .map(|(t, _)| *t)
+            .collect();
+        let boom_gap_max_ms = boom_t
+            .windows(2)
+            .map(|w| (w[1] - w[0]) * 1e-3)
+            .fold(0.0, f64::max);
+        let jitter = summary
+            .lines()
+            .find(|l| l.contains("tick_jitter_us"))
+            .map(|l| l.split_whitespace().skip(2).collect::<Vec<_>>().join(" "))
+            .unwrap_or_default();
+
+        let kernel = std::fs::read_to_string("/proc/sys/kernel/osrelease").unwrap_or_default();
+        let mut o = std::io::stdout();
+        let _ = writeln!(
+            o,
+            "{}",
+            serde_json::json!({
+                "test": "gateway_on_vcan", "controller": controller, "kernel": kernel.trim(),
+                "in_uml": in_uml(), "valve_hz": (hz * 10.0).round() / 10.0,
+                "safe_state_ms_after_bad_frame": (r_inject * 10.0).round() / 10.0,
+                "safe_state_ms_after_bus_off": (r_busoff * 10.0).round() / 10.0,
+                "safe_state_ms_after_plant_kill": (r_kill * 10.0).round() / 10.0,
+                "log_ticks": ticks, "controller_log": ctl,
+                "gateway_tick_jitter_us_p50_p99_max": jitter,
+                "boom_frame_gap_max_ms": (boom_gap_max_ms * 10.0).round() / 10.0,
+                "timing": timing.json(),
+            })
+        );
+        let _ = std::fs::remove_dir_all(&dir);
+    }));
+    let (mon_gw, mon_plant) = monitor.stop();
+    let stalled =
+        mon_gw.max_ms() > timing.covered_gw_ms || mon_plant.max_ms() > timing.covered_plant_ms;
+    println!(
         "{}",
         serde_json::json!({
-            "test": "gateway_on_vcan", "controller": controller, "kernel": kernel.trim(),
-            "in_uml": in_uml(), "valve_hz": (hz * 10.0).round() / 10.0,
-            "safe_state_ms_after_bad_frame": (r_inject * 10.0).round() / 10.0,
-            "safe_state_ms_after_bus_off": (r_busoff * 10.0).round() / 10.0,
-            "safe_state_ms_after_plant_kill": (r_kill * 10.0).round() / 10.0,
-            "log_ticks": ticks, "controller_log": ctl,
-            "gateway_tick_jitter_us_p50_p99_max": jitter,
-            "boom_frame_gap_max_ms": (boom_gap_max_ms * 10.0).round() / 10.0,
-            "timing": timing.json(),
+            "test": "gateway_on_vcan", "controller": controller, "attempt": attempt,
+            "passed": result.is_ok(), "stall_beyond_overlay": stalled,
+            "monitor_during_scenario": [mon_gw.json(), mon_plant.json()],
+            "overlay_covers_lateness_ms": {"gateway": timing.covered_gw_ms, "plant": timing.covered_plant_ms},
         })
     );
-    let _ = std::fs::remove_dir_all(&dir);
+    match result {
+        Ok(()) => true,
+        Err(_) if stalled => {
+            println!(
+                "gateway_on_vcan {controller} attempt {attempt}: failed after a stall beyond the derived overlay (gateway {:.1} ms, plant {:.1} ms against {} / {} ms covered): UML's host was starved; trying again with a fresh probe",
+                mon_gw.max_ms(),
+                mon_plant.max_ms(),
+                timing.covered_gw_ms,
+                timing.covered_plant_ms
+            );
+            false
+        }
+        Err(p) => std::panic::resume_unwind(p),
+    }
+}
+
+/// Attempts of a scenario: a failure is retried only when a stall beyond the overlay's
+/// measured cover preceded it.
+const ATTEMPTS: u32 = 3;
+
+fn run_scenario(controller: &str) {
+    for attempt in 1..=ATTEMPTS {
+        if scenario(controller, attempt) {
+            return;
+        }
+    }
+    panic!("gateway_on_vcan {controller}: every attempt ran into a UML stall beyond its overlay");
 }
 
 #[test]
 fn pid_gateway_and_plant_on_vcan0_driven_over_the_link_observed_by_candump() {
-    scenario("pid");
+    run_scenario("pid");
 }
 
 #[test]
 fn nmpc_gateway_and_plant_on_vcan0_driven_over_the_link_observed_by_candump() {
-    scenario("nmpc");
+    run_scenario("nmpc");
 }

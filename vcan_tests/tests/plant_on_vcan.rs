@@ -29,7 +29,29 @@ impl Drop for Plant {
 fn start_plant() -> Plant {
     let dir = std::env::var("EXCAVATOR_BIN_DIR")
         .expect("EXCAVATOR_BIN_DIR unset: run through `cargo run -p vcan_tests --bin vcan-runner`");
-    let config = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../configs/excavator-22t.toml");
+    // The boom-raise phase needs stroke above the machine's start: from the shipped start pose
+    // (boom 35°) a 3 s raise at 0.8 runs into the cylinder's end and the relief valve, which
+    // drags the engine below the TSC1 check. The plant starts lower here (boom 10°, arm -90°).
+    let shipped = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../configs/excavator-22t.toml");
+    let text = std::fs::read_to_string(&shipped).expect("configs/excavator-22t.toml");
+    let mut out = String::new();
+    let mut in_initial = false;
+    for l in text.lines() {
+        if l.starts_with('[') {
+            in_initial = l.starts_with("[plant.initial]");
+        }
+        let key = l.split('=').next().unwrap_or("").trim();
+        match (in_initial, key) {
+            (true, "boom_deg") => out.push_str("boom_deg = 10.0\n"),
+            (true, "arm_deg") => out.push_str("arm_deg = -90.0\n"),
+            _ => {
+                out.push_str(l);
+                out.push('\n');
+            }
+        }
+    }
+    let config = std::env::temp_dir().join(format!("plant-vcan-{}.toml", std::process::id()));
+    std::fs::write(&config, out).unwrap();
     let child = Command::new(PathBuf::from(dir).join("plant"))
         .arg("--config")
         .arg(&config)
