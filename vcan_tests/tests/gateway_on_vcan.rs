@@ -332,7 +332,6 @@ struct Bench {
     valve_feedback_timeout_ms: u32,
     velocity_window_ms: u32,
     acceleration_window_ms: u32,
-    min_samples: u32,
     overrun_tolerance_ms: u32,
     max_overruns: u32,
     overrun_window_ticks: u32,
@@ -340,20 +339,21 @@ struct Bench {
     controller_budget_ms: f64,
     link_timeout_ms: u32,
     period_ms: u32,
-    sensor_period_ms: u32,
+    swing_speed_mismatch_deg_s: f64,
+    /// The fastest the swing moves in the scenario: a joint goal's speed limit, or the
+    /// reset-to-start's (deg/s).
+    swing_speed_deg_s: f64,
 }
 
 fn bench() -> Bench {
     let c = gateway_core::config::GatewayConfig::load(&repo().join("configs/bench-vcan.toml"))
         .expect("configs/bench-vcan.toml");
-    let p = c.plant.as_ref().expect("[plant]");
     Bench {
         sensor_timeout_ms: c.sensors.boom_timeout_ms,
         engine_timeout_ms: c.sensors.engine_timeout_ms,
         valve_feedback_timeout_ms: c.sensors.valve_feedback_timeout_ms,
         velocity_window_ms: c.sensors.velocity_window_ms,
         acceleration_window_ms: c.sensors.acceleration_window_ms,
-        min_samples: c.sensors.min_samples,
         overrun_tolerance_ms: c.safety.overrun_tolerance_ms,
         max_overruns: c.safety.max_overruns,
         overrun_window_ticks: c.safety.overrun_window_ticks,
@@ -361,7 +361,12 @@ fn bench() -> Bench {
         controller_budget_ms: c.safety.controller_budget_ms,
         link_timeout_ms: c.safety.link_timeout_ms,
         period_ms: c.machine.period_ms,
-        sensor_period_ms: p.ecus.inclinometer_period_ms,
+        swing_speed_mismatch_deg_s: c.safety.swing_speed_mismatch_deg_s,
+        swing_speed_deg_s: c
+            .task
+            .joint_goal_speed_rad_s
+            .to_degrees()
+            .max(c.safety.reset.max_speed_deg_s[0]),
     }
 }
 
@@ -380,14 +385,20 @@ const MARGIN: f64 = 4.0;
 /// values widened by what the probe measured. `extra(L) = ceil10(MARGIN × L)`: the worst
 /// measured lateness times the margin, rounded up to 10 ms.
 /// - sensor timeouts (and the engine's, the valve feedback's): bench + extra(plant);
-/// - estimator windows: long enough for `min_samples` sensor periods plus extra(plant);
+/// - estimator windows: bench + extra(plant) (so that a dead sensor still times out before
+///   its estimate runs out of samples);
 /// - overrun tolerance: bench + extra(gateway); max overruns: the most the supervisor would
 ///   have counted in any window of the probe under that tolerance, plus one, at least bench;
 /// - command age: at least a period + extra(gateway) (a late tick holds the last command);
 /// - controller budget: unchanged (the NMPC's solve times measured in UML, printed at the
 ///   end, are far below it);
 /// - link timeout: at least the heartbeat period + extra(plant) (the station is a nice -15
-///   thread like the plant).
+///   thread like the plant);
+/// - swing speed mismatch (the encoder's speed field against the derivative of its
+///   positions): a stall of L leaves the newest samples of the velocity window W misplaced by
+///   v·L at speed v, and the quadratic fit's end-point slope weighs them by a few 1/W (1.4/W
+///   for the newest of 21 samples): bench + 4·v·extra(plant)/W, v the fastest the swing moves
+///   here. Measured without it: 14.7 °/s against the bench's 10 after a 60 ms stall.
 #[derive(Debug, Clone)]
 struct Timing {
     sensor_timeout_ms: u32,
@@ -400,6 +411,7 @@ struct Timing {
     command_max_age_ms: u32,
     controller_budget_ms: f64,
     link_timeout_ms: u32,
+    swing_speed_mismatch_deg_s: f64,
     /// Lateness of the gateway's loop and of the plant the overlay absorbs (ms).
     covered_gw_ms: f64,
     covered_plant_ms: f64,
@@ -419,6 +431,7 @@ impl Timing {
             command_max_age_ms: b.command_max_age_ms,
             controller_budget_ms: b.controller_budget_ms,
             link_timeout_ms: b.link_timeout_ms,
+            swing_speed_mismatch_deg_s: b.swing_speed_mismatch_deg_s,
             covered_gw_ms: f64::INFINITY,
             covered_plant_ms: f64::INFINITY,
             derived: false,
@@ -428,7 +441,12 @@ impl Timing {
     fn derive(b: &Bench, gw: &Lateness, plant: &Lateness) -> Self {
         let x_gw = ceil10(MARGIN * gw.max_ms());
         let x_pl = ceil10(MARGIN * plant.max_ms());
-        let window = (b.min_samples - 1) * b.sensor_period_ms + x_pl;
+        // Longer by the same extra as the timeouts: an estimate goes invalid once its window
+        // holds fewer than min_samples samples, after a silence of about window − (min_samples
+        // − 1) sensor periods; widening both by extra keeps the sensor timeout first, as in the
+        // bench config (a window of 40 ms + extra let the PID's step fail, and trip
+        // controller_fault, before the timeout after the plant's SIGKILL).
+        let velocity_window_ms = b.velocity_window_ms + x_pl;
         let overrun_tolerance_ms = b.overrun_tolerance_ms + x_gw;
         let counted = worst_overruns_in_window(
             gw,
@@ -439,13 +457,16 @@ impl Timing {
             sensor_timeout_ms: b.sensor_timeout_ms + x_pl,
             engine_timeout_ms: b.engine_timeout_ms + x_pl,
             valve_feedback_timeout_ms: b.valve_feedback_timeout_ms + x_pl,
-            velocity_window_ms: b.velocity_window_ms.max(window),
-            acceleration_window_ms: b.acceleration_window_ms.max(window),
+            velocity_window_ms,
+            acceleration_window_ms: b.acceleration_window_ms + x_pl,
             overrun_tolerance_ms,
             max_overruns: b.max_overruns.max(counted + 1).min(b.overrun_window_ticks),
             command_max_age_ms: b.command_max_age_ms.max(b.period_ms + x_gw),
             controller_budget_ms: b.controller_budget_ms,
             link_timeout_ms: b.link_timeout_ms.max(HEARTBEAT_MS as u32 + x_pl),
+            swing_speed_mismatch_deg_s: (b.swing_speed_mismatch_deg_s
+                + 4.0 * b.swing_speed_deg_s * f64::from(x_pl) / f64::from(velocity_window_ms))
+            .ceil(),
             covered_gw_ms: f64::from(x_gw),
             covered_plant_ms: f64::from(x_pl),
             derived: true,
@@ -462,7 +483,7 @@ impl Timing {
              [sensors]\nboom_timeout_ms = {st}\narm_timeout_ms = {st}\nswing_timeout_ms = {st}\n\
              engine_timeout_ms = {}\nvalve_feedback_timeout_ms = {}\nvelocity_window_ms = {}\n\
              acceleration_window_ms = {}\n\n[safety]\noverrun_tolerance_ms = {}\nmax_overruns = {}\n\
-             command_max_age_ms = {}\nlink_timeout_ms = {}\n",
+             command_max_age_ms = {}\nlink_timeout_ms = {}\nswing_speed_mismatch_deg_s = {:.1}\n",
             self.engine_timeout_ms,
             self.valve_feedback_timeout_ms,
             self.velocity_window_ms,
@@ -471,6 +492,7 @@ impl Timing {
             self.max_overruns,
             self.command_max_age_ms,
             self.link_timeout_ms,
+            self.swing_speed_mismatch_deg_s,
             st = self.sensor_timeout_ms,
         )
     }
@@ -488,6 +510,7 @@ impl Timing {
             "command_max_age_ms": self.command_max_age_ms,
             "controller_budget_ms": self.controller_budget_ms,
             "link_timeout_ms": self.link_timeout_ms,
+            "swing_speed_mismatch_deg_s": self.swing_speed_mismatch_deg_s,
             "covers_lateness_ms": {"gateway": self.covered_gw_ms, "plant": self.covered_plant_ms},
         })
     }
