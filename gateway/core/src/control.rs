@@ -76,6 +76,12 @@ impl Default for ControlOutput {
 #[error("control step failed: {0}")]
 pub struct ControlError(pub &'static str);
 
+impl ControlError {
+    /// The law has too little consecutive history to step yet (the NMPC after a start or a
+    /// tick gap): not a failure while it lasts no longer than its history takes to fill.
+    pub const NOT_READY: Self = Self("history not ready");
+}
+
 /// A control law.
 pub trait ControlStep: Send {
     /// Horizon N the law wants references for (1..=32).
@@ -175,10 +181,10 @@ impl ControlStep for NmpcLaw {
                 velocity_rad_s: input.r_yd,
             },
         };
-        let sol = *self
-            .nmpc
-            .step(&tick)
-            .map_err(|_| ControlError("nmpc step"))?;
+        let sol = *self.nmpc.step(&tick).map_err(|e| match e {
+            controller::error::StepError::HistoryNotReady { .. } => ControlError::NOT_READY,
+            _ => ControlError("nmpc step"),
+        })?;
         out.u = sol.command.valves.map(f64::from);
         out.engine_rpm = f64::from(sol.command.engine_rpm);
         out.iterations = sol.status.iterations;

@@ -180,6 +180,9 @@ pub enum StepOutcome {
     OutOfRange,
     /// The step took longer than `safety.controller_budget_ms`; dropped.
     OverBudget,
+    /// The law's history is still filling (after a start or a tick gap): the valves held at
+    /// zero, not counted as a failure for up to `2 (h + 1)` ticks in a row.
+    NotReady,
 }
 
 /// `/nmpc`: one controller step.

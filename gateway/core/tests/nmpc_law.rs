@@ -122,3 +122,54 @@ fn the_nmpc_history_stays_continuous_through_other_modes() {
         "{first:?}"
     );
 }
+
+#[test]
+fn a_run_before_the_nmpc_history_is_full_holds_safely_then_steps_without_a_trip() {
+    // Run requested 0.3 s after start (15 ticks, the NMPC needs h + 1 = 21): the first steps
+    // are NotReady, the valves held at zero, nothing counted as a controller failure; then it
+    // steps (issue 13 finding 12: this tripped controller_fault on the second tick).
+    let cfg = demo_cfg();
+    let m = &cfg.controller.model;
+    let meta = ModelMeta::new(m.history_len, m.horizon, m.hidden, cfg.controller.period_ms);
+    let nmpc = Nmpc::new(&cfg.controller, &SsmpWeights::random(meta, 5)).unwrap();
+    let law = ControlLaw::Nmpc(Box::new(NmpcLaw::new(nmpc, m.horizon)));
+    let mut sim = sim_with(&cfg, law, false, 0.3);
+    let t = sim.now_ns();
+    sim.gateway_mut().set_goal(t, far_goal());
+    sim.gateway_mut().request_mode(t, ModeRequest::Run);
+    let mut log = Log::default();
+    sim.run_for(0.6, &mut log.sink());
+    assert_eq!(sim.gateway().mode(), Mode::Run, "{:?}", first_trip(&log));
+    let outcomes: Vec<StepOutcome> = log
+        .0
+        .iter()
+        .filter_map(|r| match r {
+            Record::Nmpc(n) => Some(n.outcome),
+            _ => None,
+        })
+        .collect();
+    let not_ready = outcomes
+        .iter()
+        .take_while(|o| **o == StepOutcome::NotReady)
+        .count();
+    assert!(not_ready > 0, "{outcomes:?}");
+    assert!(
+        outcomes[not_ready..]
+            .iter()
+            .all(|o| matches!(o, StepOutcome::Converged | StepOutcome::IterationLimit)),
+        "{outcomes:?}"
+    );
+    assert!(outcomes.len() > not_ready + 5, "{outcomes:?}");
+    // While not ready the valves got zero.
+    let cmds: Vec<_> = log
+        .0
+        .iter()
+        .filter_map(|r| match r {
+            Record::Command(c) if !c.safe => Some(*c),
+            _ => None,
+        })
+        .collect();
+    for c in cmds.iter().take(not_ready.saturating_sub(1)) {
+        assert!(c.u[..3].iter().all(|u| *u == 0.0), "{c:?}");
+    }
+}

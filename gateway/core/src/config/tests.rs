@@ -235,7 +235,11 @@ fn shipped_plant_starts_at_the_start_pose_inside_the_workspace() {
         assert_eq!(initial, c.machine.start_pose_deg, "{f}: [plant.initial]");
         let q = initial.map(f64::to_radians);
         let ws = crate::config::limits::Workspace::new(&c.workspace, &c.kinematics);
-        assert_eq!(ws.violation(q), None, "{f}: plant starts outside the workspace");
+        assert_eq!(
+            ws.violation(q),
+            None,
+            "{f}: plant starts outside the workspace"
+        );
         assert_eq!(
             crate::config::limits::joint_violation(&c.machine, q),
             None,

@@ -43,7 +43,7 @@ use drivers::{BusMap, CanFrame, DecodeError, Joint, LinkError};
 use crate::clock::Clock;
 use crate::collect::{CollectCommand, Collector};
 use crate::config::{GatewayConfig, TaskConfig};
-use crate::control::{ControlInput, ControlLaw, ControlOutput, ControlStep};
+use crate::control::{ControlError, ControlInput, ControlLaw, ControlOutput, ControlStep};
 use crate::error::GatewayError;
 use crate::estimator::{Estimate, Estimator, History};
 use crate::outputs::{Datagram, Outputs};
@@ -208,6 +208,12 @@ pub struct Gateway {
     /// The run law stepped this tick (else it is given the tick to observe).
     law_stepped: bool,
     failures: u32,
+    /// Ticks in a row the law was not ready (its history filling), held safely.
+    not_ready: u32,
+    /// Most such ticks before they count as failures: twice the history the law needs.
+    max_not_ready: u32,
+    /// Engine request while held not-ready: the controller's initial gear.
+    not_ready_rpm: f64,
     tsc1: RollingCounter,
     release_left: u32,
     payload: Payload,
@@ -337,6 +343,9 @@ impl Gateway {
             held: false,
             law_stepped: false,
             failures: 0,
+            not_ready: 0,
+            max_not_ready: 2 * (history_len as u32 + 1),
+            not_ready_rpm: cfg.machine.gear_rpm(cfg.controller.gears.initial),
             tsc1: RollingCounter::default(),
             release_left: 0,
             payload: Payload {
@@ -493,6 +502,7 @@ impl Gateway {
         // mode (issue 13 finding 10). A run request takes its goal before the change.
         self.pending_goal = None;
         self.last_cmd = None;
+        self.not_ready = 0;
         if !to.is_moving() {
             self.commander = None;
         }

@@ -72,6 +72,7 @@ impl Gateway {
         self.counters.controller_steps += 1;
         let o = &self.law_out;
         let outcome = match res {
+            Err(ControlError::NOT_READY) => StepOutcome::NotReady,
             Err(_) => StepOutcome::Error,
             Ok(()) if !(o.u.iter().all(|v| v.is_finite()) && o.engine_rpm.is_finite()) => {
                 StepOutcome::NonFinite
@@ -103,8 +104,16 @@ impl Gateway {
             StepOutcome::Converged | StepOutcome::IterationLimit
         ) {
             self.failures = 0;
+            self.not_ready = 0;
             self.learn_pending = true;
             Some((o.u, o.engine_rpm))
+        } else if outcome == StepOutcome::NotReady && self.not_ready < self.max_not_ready {
+            // The history is filling (the mode's first ticks after a start, or after a tick
+            // gap the model cannot bridge): hold safely, valves at zero at the initial gear,
+            // instead of failing the step (issue 13 finding 12). Bounded: a history that never
+            // fills counts as failures.
+            self.not_ready += 1;
+            Some(([0.0; 3], self.not_ready_rpm))
         } else {
             self.counters.controller_failures += 1;
             self.failures += 1;

@@ -203,6 +203,7 @@ const fn outcome_name(o: StepOutcome) -> &'static str {
         StepOutcome::NonFinite => "non_finite",
         StepOutcome::OutOfRange => "out_of_range",
         StepOutcome::OverBudget => "over_budget",
+        StepOutcome::NotReady => "not_ready",
     }
 }
 

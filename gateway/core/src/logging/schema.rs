@@ -199,7 +199,7 @@ pub fn schema(name: &str) -> Option<Value> {
                 ("t_ns", int("tick time, ns")),
                 (
                     "outcome",
-                    json!({"type": "string", "enum": ["converged", "iteration_limit", "error", "non_finite", "out_of_range", "over_budget"]}),
+                    json!({"type": "string", "enum": ["converged", "iteration_limit", "error", "non_finite", "out_of_range", "over_budget", "not_ready"]}),
                 ),
                 ("iterations", int("gradient-descent iterations")),
                 ("cost", num_or_null("final cost J")),
