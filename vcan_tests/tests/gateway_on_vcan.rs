@@ -978,13 +978,8 @@ fn scenario(controller: &str, attempt: u32) -> bool {
             panic!("gateway exited at start ({st}):\n{}", stderr());
         }
         println!("armed after {:.1} s: {v}", t_armed.elapsed().as_secs_f64());
-        // The NMPC needs h + 1 = 21 consecutive ticks of history before its first step (a run
-        // requested earlier fails its first steps: HistoryNotReady counts as a controller
-        // failure); give every controller the same second.
-        let v = station.until(Duration::from_secs(10), "50 ticks", |v| {
-            v["ticks"].as_u64().unwrap_or(0) >= 50
-        });
-        assert!(v["faults"] == 0, "{v}");
+        // No wait: with the NMPC the run starts before its 21-tick history is full, and its
+        // first steps hold the valves at zero (not_ready) instead of tripping.
 
         // 2. Goal + run over the link.
         station.goal(7, [15.0, 35.0, -100.0]);
