@@ -12,6 +12,7 @@
 //! - [`physics`]: [`Physics`], the pure `step(&mut self, inputs, dt)`.
 //! - [`energy`]: the energy account and the paper's efficiency metric E.
 //! - [`machine`]: [`SimulatedMachine`], the physics behind virtual ECUs on the bus.
+//! - [`inject`]: device and valve faults the machine can play for hardware-in-the-loop tests.
 //! - `hydraulics`, `cylinder`, `mechanics`, `engine`: component models (internal).
 //!
 //! # Determinism
@@ -25,6 +26,7 @@ pub mod energy;
 mod engine;
 pub mod error;
 mod hydraulics;
+pub mod inject;
 pub mod kinematics;
 pub mod machine;
 mod mechanics;

@@ -15,12 +15,15 @@
 //! | valve driver | estimated flow per section, 100 ms | AVC per section | a section with no valid command within the timeout is blocked |
 //! | grapple (simulation only) | – | payload message | attach / release, ramped |
 //!
+//! Every device can be told to misbehave ([`SimulatedMachine::inject`], [`crate::inject`]):
+//! silent, frozen, jumping, flagged, out of range, cut short; a valve spool can stick open.
+//!
 //! Devices are not synchronised on a real bus; their first transmissions are staggered by a
 //! few milliseconds here, deterministically. Time stamps are integer nanoseconds from the
 //! start of the simulation.
 
 use drivers::engine::{Eec1, OverrideMode, Tsc1Monitor};
-use drivers::inclinometer::SlopeReading;
+use drivers::inclinometer::{FigureOfMerit, SlopeReading};
 use drivers::valve::{EstimatedFlow, ValveState};
 use drivers::{BusMap, BusMessage, CanFrame, DecodeError, Inclinometer, Joint};
 use rand::SeedableRng;
@@ -29,6 +32,7 @@ use rand_distr::{Distribution, StandardNormal};
 
 use crate::config::{InclinometerConfig, MachineTables};
 use crate::error::Error;
+use crate::inject::{Device, DeviceFault, Injection};
 use crate::physics::{ARM, BOOM, Inputs, Physics, SWING};
 use drivers::units::MS;
 
@@ -144,6 +148,12 @@ pub struct SimulatedMachine {
     engine_noise_rpm: f64,
     rng: ChaCha8Rng,
     counters: Counters,
+    /// Injected device faults, by [`Device::index`] (hardware-in-the-loop tests).
+    device_faults: [Option<DeviceFault>; 4],
+    /// Each device's last frame sent without a fault: what a frozen device repeats.
+    last_good: [Option<CanFrame>; 4],
+    /// Spools stuck open at this opening, per section.
+    stuck: [Option<f64>; 3],
 }
 
 impl SimulatedMachine {
@@ -190,6 +200,9 @@ impl SimulatedMachine {
             engine_noise_rpm: s.engine_speed_noise_rpm,
             rng: ChaCha8Rng::seed_from_u64(tables.plant.sim.seed),
             counters: Counters::default(),
+            device_faults: [None; 4],
+            last_good: [None; 4],
+            stuck: [None; 3],
         })
     }
 
@@ -233,11 +246,33 @@ impl SimulatedMachine {
         ]
     }
 
-    /// The valve commands and engine request the physics currently receives.
+    /// Applies one fault injection ([`crate::inject`]). A frozen device repeats the last frame
+    /// it sent before the fault.
+    pub fn inject(&mut self, injection: Injection) {
+        match injection {
+            Injection::Device(d, f) => self.device_faults[d.index()] = f,
+            Injection::Valve(j, u) => self.stuck[j.index()] = u,
+            Injection::PayloadKg(kg) => self.physics.set_payload_ramped(kg, 0.0),
+            Injection::ClearAll => {
+                self.device_faults = [None; 4];
+                self.stuck = [None; 3];
+            }
+        }
+    }
+
+    /// The injected device faults, by [`Device::index`].
+    #[must_use]
+    pub const fn device_faults(&self) -> &[Option<DeviceFault>; 4] {
+        &self.device_faults
+    }
+
+    /// The valve commands and engine request the physics currently receives (a stuck spool
+    /// in place of its section's command).
     #[must_use]
     pub fn inputs(&self) -> Inputs {
+        let u = |i: usize| self.stuck[i].unwrap_or(self.sections[i].u);
         Inputs {
-            valves: [self.sections[0].u, self.sections[1].u, self.sections[2].u],
+            valves: [u(0), u(1), u(2)],
             engine_speed_rpm: self.engine_request_rpm.unwrap_or(self.physics.idle_rpm()),
         }
     }
@@ -350,38 +385,79 @@ impl SimulatedMachine {
         }
     }
 
+    /// Sends `frame` from `device` as its injected fault says (silent, frozen, cut short).
+    fn send(&mut self, device: Device, frame: CanFrame, emit: &mut impl FnMut(CanFrame)) {
+        let i = device.index();
+        let out = match self.device_faults[i] {
+            None => {
+                self.last_good[i] = Some(frame);
+                Some(frame)
+            }
+            Some(DeviceFault::Silent) => None,
+            Some(DeviceFault::Frozen) => Some(*self.last_good[i].get_or_insert(frame)),
+            Some(DeviceFault::Short) => {
+                CanFrame::new_extended(frame.id(), &frame.data()[..frame.data().len().min(4)]).ok()
+            }
+            Some(DeviceFault::OffsetDeg(_) | DeviceFault::Error | DeviceFault::Range) => {
+                Some(frame)
+            }
+        };
+        if let Some(f) = out {
+            emit(f);
+            self.counters.emitted += 1;
+        }
+    }
+
     fn transmit(&mut self, emit: &mut impl FnMut(CanFrame)) {
         let now = self.now_ns;
         let o = *self.physics.outputs();
         let sensors = [
-            (Inclinometer::Boom, o.q[BOOM]),
-            (Inclinometer::Arm, o.q[BOOM] + o.q[ARM]),
+            (Inclinometer::Boom, Device::Boom, o.q[BOOM]),
+            (Inclinometer::Arm, Device::Arm, o.q[BOOM] + o.q[ARM]),
         ];
-        for (i, (sensor, pitch)) in sensors.into_iter().enumerate() {
+        for (i, (sensor, device, pitch)) in sensors.into_iter().enumerate() {
             if self.sched.next_incl[i] <= now {
                 self.sched.next_incl[i] += self.sched.incl;
                 let period = self.sched.incl as f64 * 1e-9;
                 let measured = self.incl[i].sample(pitch, period, &mut self.rng);
-                let reading = SlopeReading::new(measured, 0.0, period * 1e3);
-                emit(self.bus.encode_slope(sensor, &reading));
-                self.counters.emitted += 1;
+                let reading = match self.device_faults[device.index()] {
+                    Some(DeviceFault::OffsetDeg(d)) => {
+                        SlopeReading::new(measured + d.to_radians(), 0.0, period * 1e3)
+                    }
+                    Some(DeviceFault::Range) => {
+                        SlopeReading::new(88f64.to_radians(), 0.0, period * 1e3)
+                    }
+                    Some(DeviceFault::Error) => {
+                        let mut r = SlopeReading::new(measured, 0.0, period * 1e3);
+                        r.pitch.fom = FigureOfMerit::Error;
+                        r
+                    }
+                    _ => SlopeReading::new(measured, 0.0, period * 1e3),
+                };
+                let frame = self.bus.encode_slope(sensor, &reading);
+                self.send(device, frame, emit);
             }
         }
         if self.sched.next_enc <= now {
             self.sched.next_enc += self.sched.enc;
-            emit(self.bus.encode_swing(
-                o.q[SWING],
-                o.qd[SWING],
-                drivers::encoder::EncoderStatus::Ok,
-            ));
-            self.counters.emitted += 1;
+            let (mut angle, mut speed, mut status) =
+                (o.q[SWING], o.qd[SWING], drivers::encoder::EncoderStatus::Ok);
+            match self.device_faults[Device::Swing.index()] {
+                Some(DeviceFault::OffsetDeg(d)) => angle += d.to_radians(),
+                Some(DeviceFault::Error) => status = drivers::encoder::EncoderStatus::GeneralError,
+                // Saturates the speed field.
+                Some(DeviceFault::Range) => speed = 1e3,
+                _ => {}
+            }
+            let frame = self.bus.encode_swing(angle, speed, status);
+            self.send(Device::Swing, frame, emit);
         }
         if self.sched.next_eec1 <= now {
             self.sched.next_eec1 += self.sched.eec1;
             let n: f64 = StandardNormal.sample(&mut self.rng);
             let rpm = o.engine_rpm + self.engine_noise_rpm * n;
-            emit(self.bus.encode_eec1(&Eec1::speed(rpm.max(0.0))));
-            self.counters.emitted += 1;
+            let frame = self.bus.encode_eec1(&Eec1::speed(rpm.max(0.0)));
+            self.send(Device::Engine, frame, emit);
         }
         let fail_safe = self.bus.config().valves.fail_safe;
         for (i, joint) in Joint::ALL.into_iter().enumerate() {

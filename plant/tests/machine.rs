@@ -285,3 +285,119 @@ fn same_seed_same_frames_other_seed_other_noise() {
     );
     assert_ne!(a, recorded(8), "the seed drives the sensor noise");
 }
+
+fn boom_frames(bus: &drivers::BusMap, frames: &[(u64, CanFrame)]) -> Vec<CanFrame> {
+    frames
+        .iter()
+        .filter(|(_, f)| {
+            f.is_extended()
+                && matches!(
+                    bus.classify(f),
+                    Ok(BusMessage::Slope {
+                        sensor: Inclinometer::Boom,
+                        ..
+                    }) | Err(_)
+                )
+                && f.id() & 0xFF == u32::from(bus.config().boom_inclinometer.source_address)
+        })
+        .map(|(_, f)| *f)
+        .collect()
+}
+
+#[test]
+fn injected_device_faults_change_only_what_goes_on_the_bus() {
+    use plant::inject::{Device, DeviceFault, Injection, parse};
+    let mut m = machine();
+    let bus = *m.bus();
+    let _ = drive(&mut m, 200, |_, _| {});
+    // Silent: no boom frames, the others keep coming.
+    m.inject(parse("boom silent").unwrap());
+    let f = drive(&mut m, 200, |_, _| {});
+    assert!(boom_frames(&bus, &f).is_empty());
+    assert!(f.len() > 30, "{} frames from the other devices", f.len());
+    // Frozen: every frame is the last one before the fault, bit for bit.
+    m.inject(parse("boom clear").unwrap());
+    let before = boom_frames(&bus, &drive(&mut m, 100, |_, _| {}));
+    m.inject(Injection::Device(Device::Boom, Some(DeviceFault::Frozen)));
+    let frozen = boom_frames(&bus, &drive(&mut m, 200, |_, _| {}));
+    assert!(frozen.len() >= 19, "{}", frozen.len());
+    assert!(frozen.iter().all(|f| f == before.last().unwrap()));
+    // Short: 4 bytes, which the codec refuses.
+    m.inject(parse("boom short").unwrap());
+    let short = boom_frames(&bus, &drive(&mut m, 100, |_, _| {}));
+    assert!(!short.is_empty() && short.iter().all(|f| f.data().len() == 4));
+    assert!(short.iter().all(|f| bus.classify(f).is_err()));
+    // Offset, error, range: decoded readings.
+    let pitch = |frames: &[CanFrame]| -> Vec<(f64, drivers::inclinometer::FigureOfMerit)> {
+        frames
+            .iter()
+            .filter_map(|f| match bus.classify(f) {
+                Ok(BusMessage::Slope { reading, .. }) => {
+                    Some((reading.pitch.value.value()?, reading.pitch.fom))
+                }
+                _ => None,
+            })
+            .collect()
+    };
+    m.inject(parse("boom clear").unwrap());
+    let good = pitch(&boom_frames(&bus, &drive(&mut m, 100, |_, _| {})));
+    m.inject(parse("boom offset 10").unwrap());
+    let off = pitch(&boom_frames(&bus, &drive(&mut m, 100, |_, _| {})));
+    let jump = off[0].0 - good.last().unwrap().0;
+    assert!(
+        (jump - 10f64.to_radians()).abs() < 0.2f64.to_radians(),
+        "{jump}"
+    );
+    m.inject(parse("boom error").unwrap());
+    let err = pitch(&boom_frames(&bus, &drive(&mut m, 100, |_, _| {})));
+    assert!(
+        err.iter()
+            .all(|(_, fom)| *fom == drivers::inclinometer::FigureOfMerit::Error)
+    );
+    m.inject(parse("boom range").unwrap());
+    let range = pitch(&boom_frames(&bus, &drive(&mut m, 100, |_, _| {})));
+    assert!(
+        range
+            .iter()
+            .all(|(p, _)| (p.to_degrees() - 88.0).abs() < 0.1)
+    );
+    // Engine silent: no EEC1.
+    m.inject(parse("clear all").unwrap());
+    m.inject(parse("engine silent").unwrap());
+    let f = drive(&mut m, 200, |_, _| {});
+    assert!(
+        !f.iter()
+            .any(|(_, f)| matches!(bus.classify(f), Ok(BusMessage::Eec1(_))))
+    );
+    assert!(m.device_faults()[Device::Engine.index()].is_some());
+}
+
+#[test]
+fn a_stuck_spool_moves_its_joint_with_every_command_blocked() {
+    let mut m = machine();
+    let _ = drive(&mut m, 500, |_, _| {});
+    let q0 = m.physics().outputs().q;
+    m.inject(plant::inject::parse("valve boom stuck -0.3").unwrap());
+    let _ = drive(&mut m, 1000, |_, _| {});
+    assert!(m.valves_blocked().iter().all(|b| *b), "no command was sent");
+    let q1 = m.physics().outputs().q;
+    assert!(
+        q1[1] < q0[1] - 2f64.to_radians(),
+        "boom {:.2}° -> {:.2}°",
+        q0[1].to_degrees(),
+        q1[1].to_degrees()
+    );
+    m.inject(plant::inject::parse("valve boom clear").unwrap());
+    // The stop rings (oil spring against the boom's inertia) before it settles.
+    let _ = drive(&mut m, 3000, |_, _| {});
+    let q2 = m.physics().outputs().q;
+    let _ = drive(&mut m, 1000, |_, _| {});
+    let q3 = m.physics().outputs().q;
+    assert!(
+        (q3[1] - q2[1]).abs() < 0.2f64.to_radians(),
+        "freed spool still moving: {:.3}° -> {:.3}° (from {:.3}°)",
+        q2[1].to_degrees(),
+        q3[1].to_degrees(),
+        q1[1].to_degrees()
+    );
+}

@@ -6,7 +6,12 @@
 //!                                                # cannelloni CAN-over-UDP: listen:peer
 //! plant --can vcan0 --payload-at 12.0:1500 --payload-at 30:0      # attach 1.5 t at 12 s, release at 30 s
 //! plant bench --json                             # real-time factor, one JSON line per result
+//! plant --can vcan0 --inject 127.0.0.1:47200      # fault injection: `echo "boom frozen" | nc -u 127.0.0.1 47200`
 //! ```
+//! With `--inject ADDR` the plant takes fault-injection commands, one per UDP datagram
+//! (`plant::inject`: `boom silent`, `swing offset 10`, `valve boom stuck -0.4`, `clear all`, …),
+//! applies each on receipt and answers `ok` or `error: …` to the sender. Meant for loopback:
+//! anyone who can reach the port can break the simulated machine.
 //! The machine itself is `plant::SimulatedMachine` (sans-I/O); this binary only moves frames
 //! between it and a socket and feeds it the wall clock. The payload can also be attached and
 //! released over the bus with the simulation-only payload message (`configs/excavator.dbc`,
@@ -44,6 +49,9 @@ struct Args {
     /// Stop after this many seconds (default: run until SIGINT/SIGTERM).
     #[arg(long)]
     duration_s: Option<f64>,
+    /// Take fault-injection commands on this UDP address (e.g. 127.0.0.1:47200).
+    #[arg(long, value_name = "ADDR")]
+    inject: Option<SocketAddr>,
 }
 
 #[derive(Subcommand, Debug)]
@@ -87,7 +95,15 @@ fn main() -> Result<()> {
             }
             _ => bail!("give --can IFACE or --udp LISTEN:PEER (or the bench subcommand)"),
         };
-        run(tables, transport, schedule, args.duration_s).await
+        let inject = match args.inject {
+            Some(a) => Some(
+                tokio::net::UdpSocket::bind(a)
+                    .await
+                    .with_context(|| format!("binding the injection port {a}"))?,
+            ),
+            None => None,
+        };
+        run(tables, transport, schedule, args.duration_s, inject).await
     })
 }
 
@@ -157,6 +173,7 @@ async fn run(
     transport: Transport,
     schedule: Vec<(f64, f64)>,
     duration_s: Option<f64>,
+    inject: Option<tokio::net::UdpSocket>,
 ) -> Result<()> {
     let mut machine = SimulatedMachine::new(&tables)?;
     let ramp = tables.plant.bodies.payload_ramp_s;
@@ -169,6 +186,8 @@ async fn run(
     let mut rx_buf = vec![0u8; drivers::tunnel::UDP_PAYLOAD_SIZE];
     let mut tx_buf = vec![0u8; drivers::tunnel::UDP_PAYLOAD_SIZE];
     let mut rx_frames = [CanFrame::new_extended(0, &[]).expect("empty frame"); 128];
+    let mut inject_buf = [0u8; 256];
+    let mut injections = 0u64;
     let udp = match &transport {
         Transport::Udp { sock, .. } => Some(tokio::net::UdpSocket::from_std(sock.try_clone()?)?),
         Transport::Can(_) => None,
@@ -238,13 +257,30 @@ async fn run(
                     }
                 }
             }
+            rx = recv_udp_from(inject.as_ref(), &mut inject_buf) => {
+                if let (Some((n, from)), Some(sock)) = (rx, inject.as_ref()) {
+                    let reply = match std::str::from_utf8(&inject_buf[..n])
+                        .map_err(|_| "not UTF-8".to_string())
+                        .and_then(|l| plant::inject::parse(l).map_err(|e| e.to_string()))
+                    {
+                        Ok(i) => {
+                            machine.inject(i);
+                            injections += 1;
+                            eprintln!("plant: injected {i:?}");
+                            "ok".to_string()
+                        }
+                        Err(e) => format!("error: {e}"),
+                    };
+                    let _ = sock.send_to(reply.as_bytes(), from).await;
+                }
+            }
             _ = tokio::signal::ctrl_c() => break,
             _ = sigterm.recv() => break,
         }
     }
     let c = machine.counters();
     eprintln!(
-        "{{\"plant\":\"exit\",\"sim_s\":{:.3},\"emitted\":{},\"applied\":{},\"ignored\":{},\"dropped\":{},\"valve_timeouts\":{},\"tsc1_timeouts\":{},\"tx_errors\":{tx_errors}}}",
+        "{{\"plant\":\"exit\",\"sim_s\":{:.3},\"emitted\":{},\"applied\":{},\"ignored\":{},\"dropped\":{},\"valve_timeouts\":{},\"tsc1_timeouts\":{},\"tx_errors\":{tx_errors},\"injections\":{injections}}}",
         machine.now_ns() as f64 * 1e-9,
         c.emitted,
         c.applied,
@@ -263,6 +299,16 @@ async fn recv_can(t: &Transport) -> Option<CanFrame> {
             Err(_) => None,
         },
         Transport::Udp { .. } => std::future::pending().await,
+    }
+}
+
+async fn recv_udp_from(
+    u: Option<&tokio::net::UdpSocket>,
+    buf: &mut [u8],
+) -> Option<(usize, SocketAddr)> {
+    match u {
+        Some(u) => u.recv_from(buf).await.ok(),
+        None => std::future::pending().await,
     }
 }
 
