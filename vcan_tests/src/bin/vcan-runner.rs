@@ -22,6 +22,9 @@ struct Args {
     /// Give up on UML after this many seconds.
     #[arg(long, default_value_t = 1800)]
     timeout_s: u64,
+    /// Write the fault matrix's validation report here (default: target/vcan-runner/).
+    #[arg(long, value_name = "PATH")]
+    report: Option<PathBuf>,
     /// Arguments passed to every test binary (after `--`), e.g. a test name filter.
     #[arg(last = true)]
     test_args: Vec<String>,
@@ -89,6 +92,12 @@ fn main() -> Result<()> {
     // Test binaries find `plant` and `gateway` here, on the host and inside UML alike.
     // SAFETY: single-threaded at this point; nothing else reads the environment concurrently.
     unsafe { std::env::set_var("EXCAVATOR_BIN_DIR", &bin_dir) };
+    if let Some(r) = &args.report {
+        // Absolute: the tests run from their own directory, inside UML as well.
+        let abs = std::path::absolute(r).context("the report path")?;
+        // SAFETY: as above.
+        unsafe { std::env::set_var("VCAN_REPORT", abs) };
+    }
 
     let results = match detect(args.force_uml)? {
         Environment::Host => {
@@ -101,11 +110,16 @@ fn main() -> Result<()> {
                 kernel.display(),
                 modules.display()
             );
-            let env: Vec<(String, String)> = ["RUST_LOG", "VCAN_TESTS_JSON", "EXCAVATOR_BIN_DIR"]
-                .iter()
-                .filter_map(|k| std::env::var(k).ok().map(|v| (k.to_string(), v)))
-                .chain([("VCAN_TESTS_IN_UML".to_string(), "1".to_string())])
-                .collect();
+            let env: Vec<(String, String)> = [
+                "RUST_LOG",
+                "VCAN_TESTS_JSON",
+                "EXCAVATOR_BIN_DIR",
+                "VCAN_REPORT",
+            ]
+            .iter()
+            .filter_map(|k| std::env::var(k).ok().map(|v| (k.to_string(), v)))
+            .chain([("VCAN_TESTS_IN_UML".to_string(), "1".to_string())])
+            .collect();
             run_in_uml(
                 &kernel,
                 &modules,
