@@ -220,7 +220,6 @@ struct Bounds {
     period_ms: f64,
     sensor_timeout_ms: f64,
     engine_timeout_ms: f64,
-    response_timeout_ms: f64,
     velocity_window_ms: f64,
     link_timeout_ms: f64,
     valve_mismatch_ms: f64,
@@ -309,10 +308,34 @@ impl Matrix {
         );
     }
 
-    /// Resets after a trip, until idle with nothing latched; returns when the reset was sent.
+    /// Resets after a trip, until idle with nothing latched; returns when the (first) reset
+    /// was sent. A reset is refused while a fault's cause is still there (a sensor whose
+    /// estimate has not refilled its window just after the fault was cleared): it is sent
+    /// again every 2 s while the gateway stays faulted, for up to 90 s.
     fn reset(&mut self) -> f64 {
+        std::thread::sleep(Duration::from_millis(300));
         let t = unix_us();
-        self.station.mode(ModeRequest::Reset);
+        let end = Instant::now() + Duration::from_secs(90);
+        loop {
+            self.station.mode(ModeRequest::Reset);
+            let deadline = Instant::now() + Duration::from_secs(2);
+            let mut last = None;
+            while Instant::now() < deadline {
+                if let Ok(v) = self.station.rx.recv_timeout(Duration::from_millis(200)) {
+                    last = Some(v);
+                }
+            }
+            if let Some(v) = &last {
+                self.station.last = last.clone();
+                if !mode_is(v, "faulted") {
+                    break;
+                }
+            }
+            assert!(
+                Instant::now() < end,
+                "the gateway stayed faulted through 90 s of resets: {last:?}"
+            );
+        }
         self.armed();
         t
     }
@@ -360,6 +383,13 @@ impl Matrix {
             let still = self
                 .station
                 .until(Duration::from_secs(3), "telemetry", |_| true);
+            // Everything latched by now (a consequence can latch after the first trip).
+            let mut names = names;
+            for n in faults(&still) {
+                if !names.contains(&n) {
+                    names.push(n);
+                }
+            }
             let t_clear = unix_us();
             clear(self);
             let t_reset = self.reset();
@@ -630,7 +660,6 @@ fn fault_matrix_on_vcan0() {
         period_ms,
         sensor_timeout_ms: f64::from(timing.sensor_timeout_ms),
         engine_timeout_ms: f64::from(timing.engine_timeout_ms),
-        response_timeout_ms: f64::from(cfg.safety.response.timeout_ms),
         velocity_window_ms: f64::from(timing.velocity_window_ms),
         link_timeout_ms: f64::from(timing.link_timeout_ms),
         valve_mismatch_ms: f64::from(cfg.safety.valve_mismatch_ms),
@@ -692,7 +721,18 @@ fn fault_matrix_on_vcan0() {
     // --- sensors: silent, frozen, jumping, flagged, out of range, cut short ---------------
     let st = m.b.sensor_timeout_ms + m.b.period_ms;
     let tick = m.b.period_ms;
-    let frozen = m.b.response_timeout_ms + m.b.period_ms;
+    // A frozen reading is judged once the joint is expected to move at
+    // identical_min_speed_deg_s: after the arming delay, the expected speed ramps at
+    // accel_deg_s2, then identical_samples readings (10 ms apart) must repeat.
+    let rc = &cfg.safety.response;
+    let frozen_bound = |j: usize| {
+        f64::from(rc.delay_ms)
+            + 1e3 * rc.identical_min_speed_deg_s / rc.accel_deg_s2[j]
+            + 10.0 * f64::from(rc.identical_samples)
+            + period_ms
+    };
+    let (frozen_swing, frozen_boom, frozen_arm) =
+        (frozen_bound(0), frozen_bound(1), frozen_bound(2));
     let mism = m.b.velocity_window_ms + m.b.period_ms;
     type Case = (
         &'static str,
@@ -717,11 +757,11 @@ fn fault_matrix_on_vcan0() {
         ),
         (
             "boom inclinometer frozen (bit-identical frames)",
-            "frozen reading / command-motion plausibility (safety.response)",
+            "frozen reading (safety.response: delay_ms, accel_deg_s2, identical_*)",
             [0.0, 11.0, 0.0],
             1,
             &["frozen_reading", "no_response"],
-            frozen,
+            frozen_boom,
             Evidence::FrozenFrom(boom_id),
             "boom frozen",
         ),
@@ -779,11 +819,11 @@ fn fault_matrix_on_vcan0() {
         ),
         (
             "arm inclinometer frozen",
-            "frozen reading / plausibility (safety.response)",
+            "frozen reading (safety.response: delay_ms, accel_deg_s2, identical_*)",
             [0.0, 0.0, 20.0],
             2,
             &["frozen_reading", "no_response"],
-            frozen,
+            frozen_arm,
             Evidence::FrozenFrom(arm_id),
             "arm frozen",
         ),
@@ -831,11 +871,11 @@ fn fault_matrix_on_vcan0() {
         ),
         (
             "swing encoder frozen",
-            "frozen reading / plausibility (safety.response)",
+            "frozen reading (safety.response: delay_ms, accel_deg_s2, identical_*)",
             [20.0, 0.0, 0.0],
             0,
             &["frozen_reading", "no_response", "swing_speed_mismatch"],
-            frozen,
+            frozen_swing,
             Evidence::FrozenFrom(swing_id),
             "swing frozen",
         ),
@@ -936,37 +976,47 @@ fn fault_matrix_on_vcan0() {
         let mut row = Row {
             scenario: "goal outside the workspace (boom 60°, past its 48° limit)".into(),
             requirement: "a goal whose path leaves the limits is refused up front".into(),
-            expected: "refused (logged); no valve opens; no fault".into(),
+            expected: "refused; the machine holds (every joint within 0.5°); no fault".into(),
             ..Row::default()
         };
         let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
             m.armed();
             let id = m.fresh_goal();
-            let t0 = unix_us();
-            m.station.goal(id, [0.0, 60.0, -100.0]);
-            m.station.mode(ModeRequest::Run);
-            std::thread::sleep(Duration::from_secs(2));
             m.station.drain();
-            let v = m
+            let v0 = m
                 .station
                 .until(Duration::from_secs(3), "telemetry", |_| true);
-            m.dump.update();
-            let cmds = valve_commands(&m.bus, &m.dump.frames);
-            let t1 = unix_us();
-            let opened = cmds
-                .iter()
-                .any(|c| c.0 > t0 && c.0 < t1 && c.2.abs() > 0.05 && !c.3);
+            m.station.goal(id, [0.0, 60.0, -100.0]);
+            m.station.mode(ModeRequest::Run);
+            // Two seconds of telemetry: how far any joint went from where it was.
+            let end = Instant::now() + Duration::from_secs(2);
+            let mut moved = 0.0f64;
+            let mut v = v0.clone();
+            while Instant::now() < end {
+                if let Ok(x) = m.station.rx.recv_timeout(Duration::from_millis(200)) {
+                    for j in 0..3 {
+                        let d = x["q_rad"][j].as_f64().unwrap_or(f64::NAN)
+                            - v0["q_rad"][j].as_f64().unwrap_or(f64::NAN);
+                        moved = moved.max(d.abs().to_degrees());
+                        if d.is_nan() {
+                            moved = f64::INFINITY;
+                        }
+                    }
+                    v = x;
+                }
+            }
             m.station.mode(ModeRequest::Stop);
             std::thread::sleep(Duration::from_millis(300));
             m.reset();
-            (v, opened)
+            (v, moved)
         }));
         match r {
-            Ok((v, opened)) => {
-                row.pass = !opened && v["faults"] == 0 && v["goal_id"] != m.goal_id;
+            Ok((v, moved)) => {
+                // The hold may correct by a few hundredths of a degree; a started goal moves
+                // the boom by degrees within the two seconds.
+                row.pass = moved < 0.5 && v["faults"] == 0 && v["goal_id"] != m.goal_id;
                 row.observed = format!(
-                    "valve opened: {}; goal adopted: {}; faults {:?}",
-                    if opened { "YES" } else { "no" },
+                    "largest joint motion over 2 s: {moved:.2}°; goal adopted: {}; faults {:?}",
                     v["goal_id"] == m.goal_id,
                     faults(&v)
                 );
@@ -1130,7 +1180,7 @@ fn fault_matrix_on_vcan0() {
     // --- the interface down and up ----------------------------------------------------------
     m.fault(
         "vcan0 taken down for 1 s and brought up again",
-        "bus loss latched (bus_off); the safe state goes out as soon as the interface is back",
+        "interface loss latched (bus_off, when the socket next reads: the kernel reports ENETDOWN then; the outage shows first as the sensors' silence); the safe state goes out as soon as the interface is back",
         [20.0, 0.0, 0.0],
         0,
         &["bus_off"],
