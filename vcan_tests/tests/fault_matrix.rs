@@ -949,25 +949,30 @@ fn fault_matrix_on_vcan0() {
         0,
         &mut |m| {
             let mut n = 0u32;
-            let end = Instant::now() + Duration::from_secs(3);
-            let mut next = Instant::now();
+            let t0 = Instant::now();
+            let end = t0 + Duration::from_secs(3);
             while Instant::now() < end {
-                let f = match n % 4 {
-                    0 => CanFrame::new_standard(0x123, &[1, 2, 3, 4, 5, 6, 7, 8]).unwrap(),
-                    // A boom inclinometer id with 3 bytes: dropped as malformed.
-                    1 => CanFrame::new_extended(boom_id, &[0xAA, 0xBB, 0xCC]).unwrap(),
-                    // An unknown PGN (0xFFEE) from an unknown source.
-                    _ => CanFrame::new_extended(0x18FF_EE7A, &[n as u8; 8]).unwrap(),
-                };
-                send_frame(&m.can, &f);
-                n += 1;
-                // 2000 frames/s ≈ 250 kbit/s of 8-byte extended frames.
-                next += Duration::from_micros(500);
-                if let Some(d) = next.checked_duration_since(Instant::now()) {
-                    std::thread::sleep(d);
+                // 2000 frames/s ≈ 250 kbit/s of 8-byte extended frames: written in bursts to
+                // the count due by now (UML's timers are too coarse for one frame per 0.5 ms).
+                let due = (t0.elapsed().as_secs_f64() * 2000.0) as u32;
+                while n < due {
+                    let f = match n % 4 {
+                        0 => CanFrame::new_standard(0x123, &[1, 2, 3, 4, 5, 6, 7, 8]).unwrap(),
+                        // A boom inclinometer id with 3 bytes: dropped as malformed.
+                        1 => CanFrame::new_extended(boom_id, &[0xAA, 0xBB, 0xCC]).unwrap(),
+                        // An unknown PGN (0xFFEE) from an unknown source.
+                        _ => CanFrame::new_extended(0x18FF_EE7A, &[n as u8; 8]).unwrap(),
+                    };
+                    send_frame(&m.can, &f);
+                    n += 1;
                 }
+                std::thread::sleep(Duration::from_millis(2));
             }
-            format!("{n} frames written")
+            let secs = t0.elapsed().as_secs_f64();
+            format!(
+                "{n} frames written in {secs:.2} s ({:.0} frames/s)",
+                f64::from(n) / secs
+            )
         },
     );
 

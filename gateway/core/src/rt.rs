@@ -543,6 +543,13 @@ pub async fn run(
                     }
                 }
                 io.transport.flush();
+                // The interface went down under a send: the receive side may never see the
+                // error (the kernel reports it once, to the first call).
+                if io.transport.take_interface_down() && !rx.reported_down {
+                    tracing::warn!(bus = io.transport.name(), "CAN send failed: interface down");
+                    on_condition(gw, now_ns, BusCondition::Down, out);
+                    rx.reported_down = true;
+                }
                 if n_frames > 0 {
                     let sent = monotonic_ns();
                     stats.tick_to_tx.record(sent.saturating_sub(t.woke_ns));

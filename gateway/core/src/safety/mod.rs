@@ -27,7 +27,7 @@
 //! | sensor liveness independent of the wall clock | monotonic time; a kernel stamp only within ¼ of the shortest sensor timeout before the handling time ([`crate::clock::Clock::mono_from_unix`]) | – |
 //! | link age judged on the live wall clock | [`crate::clock::Clock::unix_now_ns`] | `link.max_age_ms`, `max_future_ms` |
 //! | MCAP log stopped (write error, disk full, free-space guard): `LogFailure`, trips to the safe state and re-trips after a reset while logging is down (no motion without a record); non-zero exit of `gateway run` | writer state each tick | `logging.min_free_mb` |
-//! | bus-off | transport event | – |
+//! | bus-off, interface down | transport event: an error frame, the netlink state, or a send or receive failing with ENETDOWN / ENODEV / ENXIO (latched as `bus_off`; HIL: `vcan_tests/tests/fault_matrix.rs`) | – |
 //! | latched faults survive a restart | the latched set and the run status in the state file ([`crate::persist`], written atomically with `fsync` on every change); at start a run that did not end cleanly restores `unclean_shutdown`, an unreadable or corrupt file `state_file`, and the core comes up `Faulted` with them (`GatewayOptions::restored_faults`); a failed write trips `state_file`; `[task] file` starts only after a clean exit with nothing latched (tests: `tests/restart.rs`, `gateway/tests/restart.rs`) | `safety.state_file` |
 //! | no second node commanding in our name | any frame on a command PGN (valve command, TSC1, payload) with our source address trips `foreign_commander` (the kernel filter passes them; the socket never receives its own frames) | `bus.gateway_address` |
 //! | output saturation and rate limit | [`OutputFilter`] | `safety.u_max`, `u_rate_max_per_s` |

@@ -97,6 +97,11 @@ pub struct Transport {
     port: CanPort,
     name: String,
     counters: TransportCounters,
+    /// A send failed because the interface is gone (ENETDOWN, ENODEV, ENXIO), and no send
+    /// has worked since.
+    send_down: bool,
+    /// `send_down` began and nobody has taken the news yet ([`Transport::take_interface_down`]).
+    down_unreported: bool,
 }
 
 impl Transport {
@@ -148,6 +153,8 @@ impl Transport {
             port,
             name: name.to_string(),
             counters: TransportCounters::default(),
+            send_down: false,
+            down_unreported: false,
         }
     }
 
@@ -202,8 +209,19 @@ impl Transport {
                     self.counters.tx_dropped += 1;
                     return false;
                 }
-                Err(_) => {
+                Err(e) => {
                     self.counters.tx_errors += 1;
+                    // The kernel reports an interface going down once, as a pending socket
+                    // error, to whichever call comes first; every tick sends, so that is
+                    // usually a send, and the receive side never hears of it.
+                    let gone = matches!(
+                        e.raw_os_error(),
+                        Some(libc::ENETDOWN | libc::ENODEV | libc::ENXIO)
+                    );
+                    if gone && !self.send_down {
+                        self.down_unreported = true;
+                    }
+                    self.send_down |= gone;
                     return false;
                 }
             },
@@ -212,10 +230,17 @@ impl Transport {
         };
         if ok {
             self.counters.tx_frames += 1;
+            self.send_down = false;
         } else {
             self.counters.tx_dropped += 1;
         }
         ok
+    }
+
+    /// `true` once per outage: a send found the interface gone (ENETDOWN, ENODEV, ENXIO) since
+    /// the last call. The shell reports it to the core as [`BusCondition::Down`].
+    pub fn take_interface_down(&mut self) -> bool {
+        std::mem::take(&mut self.down_unreported)
     }
 
     /// Ends a batch: the tunnel sends its datagram; the others send frame by frame already.
