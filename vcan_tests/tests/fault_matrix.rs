@@ -942,7 +942,7 @@ fn fault_matrix_on_vcan0() {
 
     // --- malformed and unknown traffic at full bus load: counted, no trip -----------------
     m.no_trip(
-        "11-bit ids, wrong-DLC frames and unknown PGNs at full bus load (2000 frames/s for 3 s)",
+        "11-bit ids, wrong-DLC frames and unknown PGNs filling the bus (1400 frames/s for 3 s on top of ~600 frames/s of traffic: ~2000 frames/s, 250 kbit/s)",
         "bad input is a counted drop, never a trip or a moving boom",
         "no fault; the run goes on",
         [20.0, 0.0, 0.0],
@@ -952,9 +952,11 @@ fn fault_matrix_on_vcan0() {
             let t0 = Instant::now();
             let end = t0 + Duration::from_secs(3);
             while Instant::now() < end {
-                // 2000 frames/s ≈ 250 kbit/s of 8-byte extended frames: written in bursts to
-                // the count due by now (UML's timers are too coarse for one frame per 0.5 ms).
-                let due = (t0.elapsed().as_secs_f64() * 2000.0) as u32;
+                // A 250 kbit/s bus carries about 2000 8-byte extended frames a second; the
+                // machine's own traffic is about 600 (plant 380, gateway 200). Written in
+                // bursts to the count due by now (UML's timers are too coarse for one frame
+                // per 0.7 ms).
+                let due = (t0.elapsed().as_secs_f64() * 1400.0) as u32;
                 while n < due {
                     let f = match n % 4 {
                         0 => CanFrame::new_standard(0x123, &[1, 2, 3, 4, 5, 6, 7, 8]).unwrap(),
@@ -1196,6 +1198,26 @@ fn fault_matrix_on_vcan0() {
             std::thread::sleep(Duration::from_secs(1));
             set_link_up("vcan0", true);
             unix_us()
+        },
+        &mut |_| {},
+    );
+
+    // --- a second node on the bus commanding in our name -------------------------------------
+    m.fault(
+        "a second node sends one boom valve command with the gateway's source address",
+        "no second node commanding in our name (bus.gateway_address on a command PGN)",
+        [20.0, 0.0, 0.0],
+        0,
+        &["foreign_commander"],
+        tick,
+        Evidence::Injected,
+        &mut |m| {
+            let cmd =
+                drivers::valve::ValveCommand::from_u(0.5, drivers::valve::FailSafeMode::Block);
+            let f = m.bus.encode_valve_command(drivers::Joint::Boom, &cmd);
+            let t = unix_us();
+            send_frame(&m.can, &f);
+            t
         },
         &mut |_| {},
     );

@@ -445,6 +445,13 @@ fn on_rx(
                 let done = gw.clock().unix_now_ns();
                 stats.rx_to_handled.record(done.saturating_sub(t));
             }
+            if rx.reported_down {
+                // A frame came through: the interface is back and the bus usable (a virtual
+                // or USB interface has no controller state to say so). The latch stays until
+                // the operator resets; the reset is no longer refused for a dead bus.
+                tracing::info!(bus = io.transport.name(), "CAN interface back");
+                on_condition(gw, now_ns, BusCondition::ErrorActive, out);
+            }
             rx.reported_down = false;
         }
         Ok(Some(RxEvent::ErrorFrame { conditions, .. })) => {

@@ -82,10 +82,21 @@ fn main() -> Result<()> {
         .build()?;
     rt.block_on(async {
         let transport = match (&args.can, &args.udp) {
-            (Some(iface), None) => Transport::Can(
-                socketcan::tokio::CanSocket::open(iface)
-                    .with_context(|| format!("opening SocketCAN interface {iface}"))?,
-            ),
+            (Some(iface), None) => {
+                let sock = socketcan::tokio::CanSocket::open(iface)
+                    .with_context(|| format!("opening SocketCAN interface {iface}"))?;
+                // The devices listen to the gateway only (valve commands, TSC1, payload: all
+                // from its source address), as their controllers filter in hardware: other
+                // traffic, a flood included, never reaches this loop.
+                let sa = u32::from(tables.bus.gateway_address);
+                let eff = 0x8000_0000; // CAN_EFF_FLAG
+                socketcan::SocketOptions::set_filters(
+                    &sock,
+                    &[socketcan::CanFilter::new(eff | sa, eff | 0xFF)],
+                )
+                .with_context(|| format!("setting the receive filter on {iface}"))?;
+                Transport::Can(sock)
+            }
             (None, Some(spec)) => {
                 let (listen, peer) = parse_udp(spec)?;
                 let sock = std::net::UdpSocket::bind(listen)
