@@ -465,11 +465,11 @@ impl Matrix {
             Evidence::Injected => Some(t_inj),
             Evidence::LastFrame(id) => frames
                 .iter()
-                .filter(|(t, f)| {
+                .rev()
+                .find(|(t, f)| {
                     f.id() == id && f.data().len() == 8 && *t < t_clear && *t > t_inj - 1e6
                 })
-                .map(|(t, _)| *t)
-                .last(),
+                .map(|(t, _)| *t),
             Evidence::FrozenFrom(id) => {
                 let run: Vec<&(f64, CanFrame)> = frames
                     .iter()
@@ -490,9 +490,9 @@ impl Matrix {
                 let sa = u32::from(self.bus.config().gateway_address);
                 frames
                     .iter()
-                    .filter(|(t, f)| f.is_extended() && f.id() & 0xFF == sa && *t < t_end)
+                    .rev()
+                    .find(|(t, f)| f.is_extended() && f.id() & 0xFF == sa && *t < t_end)
                     .map(|(t, _)| *t)
-                    .last()
             }
         }
     }
@@ -1106,8 +1106,7 @@ fn fault_matrix_on_vcan0() {
             for d in sent.iter().rev().take(rejects as usize) {
                 m.station.send_raw(d);
             }
-            let t = unix_us();
-            t
+            unix_us()
         },
         &mut |_| {},
     );
@@ -1122,8 +1121,7 @@ fn fault_matrix_on_vcan0() {
         &mut |m| {
             m.station.heartbeat_on.store(false, Ordering::Relaxed);
             std::thread::sleep(Duration::from_millis(150));
-            let t = m.station.last_heartbeat_us.load(Ordering::Relaxed) as f64;
-            t
+            m.station.last_heartbeat_us.load(Ordering::Relaxed) as f64
         },
         &mut |m| {
             m.station.heartbeat_on.store(true, Ordering::Relaxed);
@@ -1169,8 +1167,7 @@ fn fault_matrix_on_vcan0() {
         Evidence::Injected,
         &mut |m| {
             m.inj.send("payload 3000");
-            let t = m.inj.send("valve boom stuck -0.4");
-            t
+            m.inj.send("valve boom stuck -0.4")
         },
         &mut |m| {
             // Stuck until the jaws reach the ground keep-out or 3 s: the workspace trip too.
@@ -1187,7 +1184,7 @@ fn fault_matrix_on_vcan0() {
     // --- the interface down and up ----------------------------------------------------------
     m.fault(
         "vcan0 taken down for 1 s and brought up again",
-        "interface loss latched (bus_off, when the socket next reads: the kernel reports ENETDOWN then; the outage shows first as the sensors' silence); the safe state goes out as soon as the interface is back",
+        "interface loss latched (bus_off: the kernel reports ENETDOWN once, to the next send or receive; the outage shows first as the sensors' silence); the safe state goes out as soon as the interface is back",
         [20.0, 0.0, 0.0],
         0,
         &["bus_off"],
@@ -1430,7 +1427,7 @@ fn fault_matrix_on_vcan0() {
             std::thread::sleep(Duration::from_millis(50));
         };
         exit_row.pass = status.is_some_and(|s| !s.success());
-        exit_row.observed = format!("exit status {status:?}");
+        exit_row.observed = status.map_or("no exit within 10 s".into(), |s| s.to_string());
     }
     m.rows.push(exit_row);
     m.station.heartbeat_on.store(false, Ordering::Relaxed);

@@ -886,7 +886,14 @@ pub fn send_frame(s: &socketcan::CanSocket, frame: &CanFrame) {
         Id::Standard(StandardId::new(frame.id() as u16).unwrap())
     };
     let f = socketcan::CanFrame::new(id, frame.data()).unwrap();
-    s.write_frame(&f).expect("writing a frame to vcan0");
+    match s.write_frame(&f) {
+        // An outage of the interface is reported once, to the next call on every socket
+        // bound to it: that was the news, not this frame's fate.
+        Err(e) if e.raw_os_error() == Some(libc::ENETDOWN) => {
+            s.write_frame(&f).expect("writing a frame to vcan0");
+        }
+        r => r.expect("writing a frame to vcan0"),
+    }
 }
 
 pub fn write_error_frame(s: &socketcan::CanSocket, bits: u32) {
