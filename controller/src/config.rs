@@ -279,6 +279,13 @@ pub struct NmpcConfig {
     /// forth. 0 = always compensate.
     #[serde(default)]
     pub dead_band_rad: [f32; JOINTS],
+    /// Brake by closing, not by reversing: while a joint moves faster than this (rad/s), the
+    /// optimiser may not open its valve against the motion. A closed swing valve brakes the
+    /// house on the motor's crossover reliefs; a reversed one adds pump flow that goes over
+    /// those same reliefs at their setting, engine energy for almost no extra braking. Not in
+    /// the paper (0 = off, eq. 8 as written).
+    #[serde(default)]
+    pub brake_by_closing_rad_s: [f32; JOINTS],
     /// GD iterations per solve (paper: 30).
     #[serde(default = "default_iterations")]
     pub max_iterations: u32,
@@ -572,6 +579,12 @@ impl ControllerConfig {
             "must be in [0, 1] rad",
         )?;
         check_each(
+            &n.brake_by_closing_rad_s,
+            "nmpc.brake_by_closing_rad_s",
+            |v| (0.0..=100.0).contains(&v),
+            "must be in [0, 100] rad/s (0 = off)",
+        )?;
+        check_each(
             &n.rate_weight,
             "nmpc.rate_weight",
             |v| (0.0..=1e9).contains(&v),
@@ -712,6 +725,7 @@ impl ControllerConfig {
                 rate_weight: [0.0; JOINTS],
                 opening_weight: [0.0; JOINTS],
                 dead_band_rad: [0.0; JOINTS],
+                brake_by_closing_rad_s: [0.0; JOINTS],
                 max_iterations: 30,
                 tolerance: 0.0,
                 output: OutputRule::Mean,

@@ -942,37 +942,49 @@ fn fault_matrix_on_vcan0() {
 
     // --- malformed and unknown traffic at full bus load: counted, no trip -----------------
     m.no_trip(
-        "11-bit ids, wrong-DLC frames and unknown PGNs filling the bus (1400 frames/s for 3 s on top of ~600 frames/s of traffic: ~2000 frames/s, 250 kbit/s)",
+        "11-bit ids, wrong-DLC frames and unknown PGNs filling the bus for 3 s (up to 1400 frames/s on top of ~600 frames/s of traffic: ~2000 frames/s fill 250 kbit/s)",
         "bad input is a counted drop, never a trip or a moving boom",
         "no fault; the run goes on",
         [20.0, 0.0, 0.0],
         0,
-        &mut |m| {
-            let mut n = 0u32;
-            let t0 = Instant::now();
-            let end = t0 + Duration::from_secs(3);
-            while Instant::now() < end {
-                // A 250 kbit/s bus carries about 2000 8-byte extended frames a second; the
-                // machine's own traffic is about 600 (plant 380, gateway 200). Written in
-                // bursts to the count due by now (UML's timers are too coarse for one frame
-                // per 0.7 ms).
-                let due = (t0.elapsed().as_secs_f64() * 1400.0) as u32;
-                while n < due {
-                    let f = match n % 4 {
-                        0 => CanFrame::new_standard(0x123, &[1, 2, 3, 4, 5, 6, 7, 8]).unwrap(),
-                        // A boom inclinometer id with 3 bytes: dropped as malformed.
-                        1 => CanFrame::new_extended(boom_id, &[0xAA, 0xBB, 0xCC]).unwrap(),
-                        // An unknown PGN (0xFFEE) from an unknown source.
-                        _ => CanFrame::new_extended(0x18FF_EE7A, &[n as u8; 8]).unwrap(),
-                    };
-                    send_frame(&m.can, &f);
-                    n += 1;
+        &mut |_| {
+            let can = {
+                use socketcan::Socket;
+                socketcan::CanSocket::open("vcan0").expect("vcan0")
+            };
+            // The flood runs at the lowest priority: the machine's ECUs (the plant) and the
+            // gateway are not this test's CPU to starve on UML's single CPU, where every frame
+            // costs each of the four readers a system call; it writes what is left over, up
+            // to the bus's capacity, and the row says how much that was.
+            let flood = std::thread::spawn(move || {
+                set_thread_nice(19);
+                let mut n = 0u32;
+                let t0 = Instant::now();
+                let end = t0 + Duration::from_secs(3);
+                while Instant::now() < end {
+                    // A 250 kbit/s bus carries about 2000 8-byte extended frames a second;
+                    // the machine's own traffic is about 600 (plant 380, gateway 200).
+                    // Written in bursts to the count due by now (UML's timers are too coarse
+                    // for one frame per 0.7 ms).
+                    let due = (t0.elapsed().as_secs_f64() * 1400.0) as u32;
+                    while n < due {
+                        let f = match n % 4 {
+                            0 => CanFrame::new_standard(0x123, &[1, 2, 3, 4, 5, 6, 7, 8]).unwrap(),
+                            // A boom inclinometer id with 3 bytes: dropped as malformed.
+                            1 => CanFrame::new_extended(boom_id, &[0xAA, 0xBB, 0xCC]).unwrap(),
+                            // An unknown PGN (0xFFEE) from an unknown source.
+                            _ => CanFrame::new_extended(0x18FF_EE7A, &[n as u8; 8]).unwrap(),
+                        };
+                        send_frame(&can, &f);
+                        n += 1;
+                    }
+                    std::thread::sleep(Duration::from_millis(2));
                 }
-                std::thread::sleep(Duration::from_millis(2));
-            }
-            let secs = t0.elapsed().as_secs_f64();
+                (n, t0.elapsed().as_secs_f64())
+            });
+            let (n, secs) = flood.join().unwrap();
             format!(
-                "{n} frames written in {secs:.2} s ({:.0} frames/s)",
+                "{n} frames written in {secs:.2} s ({:.0} frames/s, at nice 19)",
                 f64::from(n) / secs
             )
         },

@@ -202,6 +202,11 @@ pub struct Nmpc {
     margin: f32,
     valve_min: [f32; JOINTS],
     valve_max: [f32; JOINTS],
+    brake_by_closing: [f32; JOINTS],
+    /// This tick's box for the openings: the configured one, narrowed by
+    /// `brake_by_closing` to the side of the motion.
+    lo: [f32; JOINTS],
+    hi: [f32; JOINTS],
     gear_rpm: [f32; 3],
     cooldown_ns: u64,
     initial_gear: Gear,
@@ -360,6 +365,9 @@ impl Nmpc {
             margin: nc.gear_switch_margin,
             valve_min: nc.valve_min,
             valve_max: nc.valve_max,
+            brake_by_closing: nc.brake_by_closing_rad_s,
+            lo: nc.valve_min,
+            hi: nc.valve_max,
             gear_rpm: cfg.gears.rpm,
             cooldown_ns: u64::from(cfg.gears.cooldown_ms) * 1_000_000,
             initial_gear: cfg.gears.initial,
@@ -571,6 +579,17 @@ impl Nmpc {
         }
         self.r_pos.copy_from_slice(rp);
         self.r_vel.copy_from_slice(rv);
+        for k in 0..JOINTS {
+            // A positive opening drives the joint positive (as the PID's e = r - q does).
+            let (qd, b) = (input.state[JOINTS + k], self.brake_by_closing[k]);
+            self.lo[k] = self.valve_min[k];
+            self.hi[k] = self.valve_max[k];
+            if b > 0.0 && qd > b {
+                self.lo[k] = self.lo[k].max(0.0).min(self.hi[k]);
+            } else if b > 0.0 && qd < -b {
+                self.hi[k] = self.hi[k].min(0.0).max(self.lo[k]);
+            }
+        }
         let t = self.hist.ticks - 1;
         let (h, jp) = (self.h, self.jp);
         let first = self.hist.slot(t + 1 - h as u64);
@@ -752,8 +771,9 @@ impl Nmpc {
                 let v = if warm {
                     self.prev_u[(i + 1).min(n - 1) * INPUT_DIM + k]
                 } else {
-                    0.0f32.clamp(self.valve_min[k], self.valve_max[k])
-                };
+                    0.0
+                }
+                .clamp(self.lo[k], self.hi[k]);
                 self.u[i * INPUT_DIM + k] = v;
             }
         }
@@ -812,7 +832,7 @@ impl Nmpc {
                     let g = self.g_u[idx];
                     finite &= g.is_finite();
                     let old = self.u[idx];
-                    let new = (old - eta[k] * g).clamp(self.valve_min[k], self.valve_max[k]);
+                    let new = (old - eta[k] * g).clamp(self.lo[k], self.hi[k]);
                     max_step = max_step.max((new - old).abs());
                     self.u[idx] = new;
                 }
@@ -920,7 +940,7 @@ impl Nmpc {
                 OutputRule::Mean => {
                     let s: f32 = (0..self.n).map(|i| self.u[i * INPUT_DIM + k]).sum();
                     // The mean of values inside the box is inside it; clamp away rounding.
-                    (s / self.n as f32).clamp(self.valve_min[k], self.valve_max[k])
+                    (s / self.n as f32).clamp(self.lo[k], self.hi[k])
                 }
             };
         }

@@ -812,3 +812,46 @@ fn rate_and_opening_terms_add_their_closed_form_to_cost_and_gradient() {
         );
     }
 }
+
+#[test]
+fn brake_by_closing_keeps_the_opening_on_the_side_of_a_fast_motion() {
+    let (h, n, j) = (10, 5, 64);
+    let (mut cfg, w) = random_setup(h, n, j, 5);
+    cfg.nmpc.step_size = 50.0;
+    cfg.nmpc.error_threshold_rad = 0.0;
+    // Every target far below: unconstrained, the GD opens every valve negative.
+    let r_pos = vec![-3.0; 3 * n];
+    let r_vel = vec![0.0; 3 * n];
+    let solve = |brake: [f32; JOINTS], qd: [f32; JOINTS]| {
+        let mut cfg = cfg.clone();
+        cfg.nmpc.brake_by_closing_rad_s = brake;
+        let mut c = Nmpc::new(&cfg, &w).unwrap();
+        let mut rng = SplitMix64::new(6);
+        drive(&mut c, &mut rng, h, &r_pos, &r_vel);
+        let mut state = random_state(&mut rng);
+        state[JOINTS..2 * JOINTS].copy_from_slice(&qd);
+        let input = TickInput {
+            now_ns: c.last_now.map_or(0, |t| t + DT_NS),
+            state,
+            applied: random_applied(&mut rng),
+            reference: Reference {
+                position_rad: &r_pos,
+                velocity_rad_s: &r_vel,
+            },
+        };
+        let sol = *c.step(&input).unwrap();
+        (sol.command.valves, c.sequence().to_vec())
+    };
+    let (free, _) = solve([0.0; JOINTS], [0.3, -0.3, 0.01]);
+    assert!(free.iter().all(|v| *v < 0.0), "unconstrained: {free:?}");
+    // Joint 0 moves up at 0.3 rad/s: its opening may not go negative; joint 1 moves down
+    // already (no constraint against it); joint 2 is slower than the threshold.
+    let (braked, seq) = solve([0.05; JOINTS], [0.3, -0.3, 0.01]);
+    assert!(braked[0] >= 0.0, "{braked:?}");
+    assert!(braked[1] < 0.0 && braked[2] < 0.0, "{braked:?}");
+    for (i, v) in seq.iter().enumerate() {
+        if i % INPUT_DIM == 0 {
+            assert!(*v >= 0.0, "sequence element {i} = {v}");
+        }
+    }
+}
