@@ -722,11 +722,15 @@ fn fault_matrix_on_vcan0() {
     let st = m.b.sensor_timeout_ms + m.b.period_ms;
     let tick = m.b.period_ms;
     // A frozen reading is judged once the joint is expected to move at
-    // identical_min_speed_deg_s: after the arming delay, the expected speed ramps at
-    // accel_deg_s2, then identical_samples readings (10 ms apart) must repeat.
+    // identical_min_speed_deg_s: the check arms when the valve's estimated flow (one report
+    // per estimated_flow_period_ms) agrees with the command; after the arming delay the
+    // expected speed ramps at accel_deg_s2; then identical_samples readings (10 ms apart)
+    // must repeat.
     let rc = &cfg.safety.response;
+    let flow_period_ms = f64::from(machine_cfg.plant.ecus.estimated_flow_period_ms);
     let frozen_bound = |j: usize| {
-        f64::from(rc.delay_ms)
+        flow_period_ms
+            + f64::from(rc.delay_ms)
             + 1e3 * rc.identical_min_speed_deg_s / rc.accel_deg_s2[j]
             + 10.0 * f64::from(rc.identical_samples)
             + period_ms
