@@ -1,6 +1,8 @@
 //! The hot paths allocate nothing after construction: `Physics::step`, and the simulated
 //! machine's `handle_frame` + `advance_to` (ECUs, codecs, noise). A counting global allocator
-//! sees every allocation of this test binary; the test runs single-threaded on its own.
+//! counts the allocations of the test's own thread (`testkit::counted`): the harness's main
+//! thread allocates now and then meanwhile, which made a process-wide count fail 1 run in 3
+//! on a loaded machine.
 
 use drivers::Joint;
 use plant::{Inputs, MachineTables, Physics, SimulatedMachine};
@@ -24,34 +26,34 @@ fn physics_and_machine_hot_paths_do_not_allocate() {
     let mut counter = drivers::engine::RollingCounter::default();
     let mut emitted = 0u64;
 
-    let before = testkit::total();
-    // 10 s with every valve moving over its full range, the relief and end stops included.
-    for i in 0..20_000 {
-        let s = i as f64 * dt;
-        let valves = [(0.7 * s).sin(), (1.3 * s).sin(), -(0.9 * s).sin()];
-        ph.step(
-            &Inputs {
-                valves,
-                engine_speed_rpm: 1750.0,
-            },
-            dt,
-        );
-        if i == 10_000 {
-            ph.set_payload(1500.0);
+    let ((), allocations) = testkit::counted(|| {
+        // 10 s with every valve moving over its full range, the relief and end stops included.
+        for i in 0..20_000 {
+            let s = i as f64 * dt;
+            let valves = [(0.7 * s).sin(), (1.3 * s).sin(), -(0.9 * s).sin()];
+            ph.step(
+                &Inputs {
+                    valves,
+                    engine_speed_rpm: 1750.0,
+                },
+                dt,
+            );
+            if i == 10_000 {
+                ph.set_payload(1500.0);
+            }
         }
-    }
-    let mut now = 0u64;
-    for k in 0..500u64 {
-        let s = k as f64 * 0.02;
-        for (j, joint) in Joint::ALL.into_iter().enumerate() {
-            machine.handle_frame(now, &bus.encode_u(joint, (s + j as f64).sin()));
+        let mut now = 0u64;
+        for k in 0..500u64 {
+            let s = k as f64 * 0.02;
+            for (j, joint) in Joint::ALL.into_iter().enumerate() {
+                machine.handle_frame(now, &bus.encode_u(joint, (s + j as f64).sin()));
+            }
+            machine.handle_frame(now, &bus.encode_speed_request(1450.0, counter.next_value()));
+            now += 20_000_000;
+            machine.advance_to(now, &mut |_f| emitted += 1);
         }
-        machine.handle_frame(now, &bus.encode_speed_request(1450.0, counter.next_value()));
-        now += 20_000_000;
-        machine.advance_to(now, &mut |_f| emitted += 1);
-    }
-    let after = testkit::total();
+    });
     assert!(emitted > 3000, "{emitted}");
     assert!(machine.counters().applied >= 2000);
-    assert_eq!(after - before, 0, "allocations in the hot paths");
+    assert_eq!(allocations, 0, "allocations in the hot paths");
 }

@@ -1179,7 +1179,13 @@ fn fault_matrix_on_vcan0() {
         [20.0, 0.0, 0.0],
         0,
         &["valve_mismatch", "workspace", "no_response"],
-        m.b.valve_mismatch_ms + m.b.plant_flow_period_ms + tick,
+        // The stuck spool opens with its time constant (3 τ to 95 %); the first estimated-flow
+        // report that contradicts the command comes within a report period; the mismatch
+        // must then last valve_mismatch_ms; the trip goes out at the next tick.
+        3e3 * machine_cfg.plant.valves.boom.spool_time_constant_s
+            + m.b.plant_flow_period_ms
+            + m.b.valve_mismatch_ms
+            + tick,
         Evidence::Injected,
         &mut |m| {
             m.inj.send("payload 3000");
