@@ -80,14 +80,12 @@ fn thousand_ticks_allocate_nothing() {
         let mut rng = SplitMix64::new(1);
         // Warm-up: history, sample ring, first training and a task restart.
         let next = run(&mut c, 100, 0, &mut rng, &r_pos, &r_vel);
-        let before = testkit::total();
-        run(&mut c, 1000, next, &mut rng, &r_pos, &r_vel);
-        let after = testkit::total();
+        // Counted on this thread: the harness's own thread allocates now and then meanwhile.
+        let (_, allocations) =
+            testkit::counted(|| run(&mut c, 1000, next, &mut rng, &r_pos, &r_vel));
         assert_eq!(
-            after - before,
-            0,
-            "{sel:?} {search:?}: {} allocations in 1000 ticks",
-            after - before
+            allocations, 0,
+            "{sel:?} {search:?}: {allocations} allocations in 1000 ticks"
         );
     }
     let pid_cfg = PidConfig {
@@ -102,10 +100,11 @@ fn thousand_ticks_allocate_nothing() {
         valve_max: [1.0; 3],
     };
     let mut pid = Pid::from_parts(&pid_cfg, &GearConfig::default());
-    let before = testkit::total();
-    for k in 0..1000 {
-        let q = [k as f32 * 1e-3; 3];
-        pid.step(q, [0.0; 3], [0.5; 3], [0.0; 3], 0.02).unwrap();
-    }
-    assert_eq!(testkit::total() - before, 0);
+    let ((), allocations) = testkit::counted(|| {
+        for k in 0..1000 {
+            let q = [k as f32 * 1e-3; 3];
+            pid.step(q, [0.0; 3], [0.5; 3], [0.0; 3], 0.02).unwrap();
+        }
+    });
+    assert_eq!(allocations, 0);
 }
