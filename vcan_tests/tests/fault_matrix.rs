@@ -725,14 +725,16 @@ fn fault_matrix_on_vcan0() {
     // identical_min_speed_deg_s: the check arms when the valve's estimated flow (one report
     // per estimated_flow_period_ms) agrees with the command; after the arming delay the
     // expected speed ramps at accel_deg_s2; then identical_samples readings (10 ms apart)
-    // must repeat.
+    // must repeat, identical_samples_shared while another section is open too (the PID's
+    // hold corrections on the other joints open theirs now and then: seen at 683 ms on the
+    // boom against 100-170 ms in other runs).
     let rc = &cfg.safety.response;
     let flow_period_ms = f64::from(machine_cfg.plant.ecus.estimated_flow_period_ms);
     let frozen_bound = |j: usize| {
         flow_period_ms
             + f64::from(rc.delay_ms)
             + 1e3 * rc.identical_min_speed_deg_s / rc.accel_deg_s2[j]
-            + 10.0 * f64::from(rc.identical_samples)
+            + 10.0 * f64::from(rc.identical_samples.max(rc.identical_samples_shared))
             + period_ms
     };
     let (frozen_swing, frozen_boom, frozen_arm) =
