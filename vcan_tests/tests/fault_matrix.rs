@@ -255,6 +255,13 @@ fn ids(bus: &BusMap) -> (u32, u32, u32, u32) {
     )
 }
 
+/// Any decodable frame of the device (after a jump, the first one carries it).
+fn any_slope(bus: &BusMap, f: &CanFrame) -> bool {
+    matches!(bus.classify(f), Ok(BusMessage::Slope { .. }))
+}
+fn any_swing(bus: &BusMap, f: &CanFrame) -> bool {
+    matches!(bus.classify(f), Ok(BusMessage::Swing(_)))
+}
 fn slope_fom_error(bus: &BusMap, f: &CanFrame) -> bool {
     matches!(bus.classify(f), Ok(BusMessage::Slope { reading, .. }) if reading.pitch.fom == FigureOfMerit::Error)
 }
@@ -638,14 +645,7 @@ fn fault_matrix_on_vcan0() {
         use socketcan::Socket;
         socketcan::CanSocket::open("vcan0").expect("vcan0")
     };
-    let bench = bench();
-    std::thread::sleep(Duration::from_millis(500));
-    let (lat_gw, lat_plant) = probe_latency(PROBE_S);
-    let timing = if in_uml() {
-        Timing::derive(&bench, &lat_gw, &lat_plant)
-    } else {
-        Timing::bench(&bench)
-    };
+    let (lat_gw, lat_plant, timing) = probe_and_timing(&bench());
     println!(
         "{}",
         serde_json::json!({"test": "fault_matrix", "in_uml": in_uml(),
@@ -778,9 +778,7 @@ fn fault_matrix_on_vcan0() {
             1,
             &["boom_sensor_rate"],
             tick,
-            Evidence::FirstFaulty(boom_id, |bus, f| {
-                matches!(bus.classify(f), Ok(BusMessage::Slope { .. }))
-            }),
+            Evidence::FirstFaulty(boom_id, any_slope),
             "boom offset 10",
         ),
         (
@@ -840,9 +838,7 @@ fn fault_matrix_on_vcan0() {
             2,
             &["arm_sensor_rate"],
             tick,
-            Evidence::FirstFaulty(arm_id, |bus, f| {
-                matches!(bus.classify(f), Ok(BusMessage::Slope { .. }))
-            }),
+            Evidence::FirstFaulty(arm_id, any_slope),
             "arm offset 10",
         ),
         (
@@ -892,9 +888,7 @@ fn fault_matrix_on_vcan0() {
             0,
             &["swing_sensor_rate"],
             tick,
-            Evidence::FirstFaulty(swing_id, |bus, f| {
-                matches!(bus.classify(f), Ok(BusMessage::Swing(_)))
-            }),
+            Evidence::FirstFaulty(swing_id, any_swing),
             "swing offset 10",
         ),
         (
@@ -930,7 +924,6 @@ fn fault_matrix_on_vcan0() {
     ];
     for (name, req, delta, j, expected, bound, ev, cmd) in cases {
         let dev = cmd.split_whitespace().next().unwrap().to_string();
-        // For a jump the evidence is the first frame after the injection (its value jumped).
         m.fault(
             name,
             req,

@@ -55,13 +55,7 @@ fn scenario(controller: &str, attempt: u32) -> bool {
     };
 
     // 0. Latency probe with the plant running, and the timing derived from it.
-    std::thread::sleep(Duration::from_millis(500));
-    let (lat_gw, lat_plant) = probe_latency(PROBE_S);
-    let timing = if in_uml() {
-        Timing::derive(&b, &lat_gw, &lat_plant)
-    } else {
-        Timing::bench(&b)
-    };
+    let (lat_gw, lat_plant, timing) = probe_and_timing(&b);
     println!(
         "{}",
         serde_json::json!({

@@ -505,6 +505,19 @@ impl Timing {
     }
 }
 
+/// The latency probe (with the plant already running) and the timing the gateway runs with:
+/// inside UML derived from the probe, natively the bench config's.
+pub fn probe_and_timing(b: &Bench) -> (Lateness, Lateness, Timing) {
+    std::thread::sleep(Duration::from_millis(500));
+    let (lat_gw, lat_plant) = probe_latency(PROBE_S);
+    let timing = if in_uml() {
+        Timing::derive(b, &lat_gw, &lat_plant)
+    } else {
+        Timing::bench(b)
+    };
+    (lat_gw, lat_plant, timing)
+}
+
 // ----- configs ---------------------------------------------------------------------------
 
 /// Gateway link addresses of the test (the config's `listen` and `peer`).
@@ -602,14 +615,21 @@ pub struct Station {
     pub sent: Mutex<Vec<Vec<u8>>>,
 }
 
-pub fn send_sealed(tx: &Mutex<LinkSender>, sock: &UdpSocket, to: SocketAddr, msg: &LinkMessage) {
-    let mut buf = [0u8; MAX_PACKET_LEN];
+/// Seals `msg` into `buf` and sends it; returns its length.
+pub fn send_sealed(
+    tx: &Mutex<LinkSender>,
+    sock: &UdpSocket,
+    to: SocketAddr,
+    msg: &LinkMessage,
+    buf: &mut [u8; MAX_PACKET_LEN],
+) -> usize {
     // Sealed and sent under the lock: sequence numbers go out in order.
     let tx = &mut *tx.lock().unwrap();
     let n = tx
-        .seal(msg, gateway_core::clock::unix_now_ns(), &mut buf)
+        .seal(msg, gateway_core::clock::unix_now_ns(), buf)
         .expect("sealing a station datagram");
     sock.send_to(&buf[..n], to).expect("sending to the gateway");
+    n
 }
 
 pub const fn mode_name(m: OperatingMode) -> &'static str {
@@ -661,7 +681,9 @@ impl Station {
                 while !stop.load(Ordering::Relaxed) {
                     if on.load(Ordering::Relaxed) {
                         counter = counter.wrapping_add(1);
-                        send_sealed(&tx, &sock, gateway, &LinkMessage::Heartbeat { counter });
+                        let mut buf = [0u8; MAX_PACKET_LEN];
+                        let msg = LinkMessage::Heartbeat { counter };
+                        send_sealed(&tx, &sock, gateway, &msg, &mut buf);
                         last.store(unix_us() as u64, Ordering::Relaxed);
                     }
                     next += Duration::from_millis(HEARTBEAT_MS);
@@ -721,13 +743,7 @@ impl Station {
 
     pub fn send(&self, msg: &LinkMessage) {
         let mut buf = [0u8; MAX_PACKET_LEN];
-        let tx = &mut *self.tx.lock().unwrap();
-        let n = tx
-            .seal(msg, gateway_core::clock::unix_now_ns(), &mut buf)
-            .expect("sealing a station datagram");
-        self.sock
-            .send_to(&buf[..n], self.gateway)
-            .expect("sending to the gateway");
+        let n = send_sealed(&self.tx, &self.sock, self.gateway, msg, &mut buf);
         self.sent.lock().unwrap().push(buf[..n].to_vec());
     }
 
