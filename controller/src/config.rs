@@ -309,10 +309,10 @@ pub struct NmpcConfig {
     /// A gear change needs a cost at least this much lower (relative) than staying.
     #[serde(default)]
     pub gear_switch_margin: f32,
-    /// Lower valve bounds.
+    /// Lower bounds of the valve command (after the dead-zone compensation), in [-1, 0].
     #[serde(default = "default_valve_min")]
     pub valve_min: [f32; JOINTS],
-    /// Upper valve bounds.
+    /// Upper bounds of the valve command (after the dead-zone compensation), in [0, 1].
     #[serde(default = "default_valve_max")]
     pub valve_max: [f32; JOINTS],
 }

@@ -97,7 +97,7 @@ fn main() -> anyhow::Result<()> {
     }
     let e = *sim.machine().physics().energy();
     println!(
-        "  kJ: shaft {:.0} hyd {:.0} unload {:.0} meter_in {:.0} meter_out {:.0} relief {:.0} leak {:.0} act_mech {:.0} friction {:.0} brake {:.0} endstop {:.0} compr {:.0} act_hyd {:.0} makeup {:.0} line_relief {:.0}",
+        "  kJ: shaft {:.0} hyd {:.0} unload {:.0} meter_in {:.0} meter_out {:.0} relief {:.0} leak {:.0} act_mech {:.0} friction {:.0} brake {:.0} endstop {:.0} compr {:.0} act_hyd {:.0} makeup {:.0} line_relief {:.0} (swing/boom/arm {:.1}/{:.1}/{:.1})",
         e.pump_shaft_j / 1e3,
         e.pump_hydraulic_j / 1e3,
         e.unloading_j / 1e3,
@@ -112,7 +112,10 @@ fn main() -> anyhow::Result<()> {
         e.compression_j / 1e3,
         e.actuator_hydraulic_j / 1e3,
         e.makeup_j / 1e3,
-        e.line_relief_j / 1e3
+        e.line_relief_j / 1e3,
+        e.line_relief_by_joint_j[0] / 1e3,
+        e.line_relief_by_joint_j[1] / 1e3,
+        e.line_relief_by_joint_j[2] / 1e3
     );
     // Boom oscillation while its reference rests: half peak-to-peak of q - 0.5 s moving
     // average over 1 s windows.

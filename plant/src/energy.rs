@@ -56,6 +56,11 @@ pub struct EnergyAccount {
     pub makeup_j: f64,
     /// Port and swing crossover relief losses (J).
     pub line_relief_j: f64,
+    /// `line_relief_j` by actuator (swing, boom, arm), to tell which joint drives into a relief.
+    pub line_relief_by_joint_j: [f64; 3],
+    /// The swing's share of `line_relief_j` while the house decelerates: its kinetic energy
+    /// (and any pump flow of a reversed valve) braked on the crossover reliefs.
+    pub swing_relief_braking_j: f64,
     /// Internal leakage losses (J).
     pub leakage_j: f64,
     /// Work done compressing oil `∫p·C·ṗ` (J; returned when it decompresses).
@@ -115,11 +120,15 @@ impl EnergyAccount {
                 self.makeup_j += pc * s.evals_q_m[k][c] * dt;
                 self.compression_j += pc * s.cap[k][c] * (pc - s.p_old[k][c]) * dt;
             }
-            if k == 0 && s.swing_relief_internal {
-                self.line_relief_j +=
-                    ((pa - pb) * s.evals_q_r[k][0] + (pb - pa) * s.evals_q_r[k][1]) * dt;
+            let line_relief = if k == 0 && s.swing_relief_internal {
+                ((pa - pb) * s.evals_q_r[k][0] + (pb - pa) * s.evals_q_r[k][1]) * dt
             } else {
-                self.line_relief_j += (pa * s.evals_q_r[k][0] + pb * s.evals_q_r[k][1]) * dt;
+                (pa * s.evals_q_r[k][0] + pb * s.evals_q_r[k][1]) * dt
+            };
+            self.line_relief_j += line_relief;
+            self.line_relief_by_joint_j[k] += line_relief;
+            if k == 0 && s.v_new[0] * (s.v_new[0] - s.v_old[0]) < 0.0 {
+                self.swing_relief_braking_j += line_relief;
             }
             self.leakage_j += (pa - pb) * s.evals_q_l[k] * dt;
             self.actuator_hydraulic_j += (pa * s.a[k][0] - pb * s.a[k][1]) * s.v_old[k] * dt;

@@ -196,6 +196,47 @@ fn energy_books_close() {
     );
 }
 
+#[test]
+fn slamming_the_swing_valve_shut_brakes_the_house_on_its_crossover_reliefs() {
+    // Swing up to speed, then close the valve at once (the NMPC's braking on the demo) or
+    // ramp it shut over 4 s: the abrupt stop books the house's kinetic energy on the
+    // crossover reliefs, while braking, on the swing alone.
+    let brake = |ramp_s: f64| {
+        let mut ph = settled([0.0, 35.0, -100.0], 1500.0, LOW, 1.0);
+        run(&mut ph, [0.7, 0.0, 0.0], LOW, 2.0, |_| false);
+        let speed = ph.outputs().qd[0];
+        ph.reset_energy();
+        let steps = (ramp_s / 0.05).round().max(1.0) as usize;
+        for k in 0..steps {
+            let u = 0.7 * (1.0 - (k + 1) as f64 / steps as f64);
+            run(&mut ph, [u, 0.0, 0.0], LOW, 0.05, |_| false);
+        }
+        run(&mut ph, [0.0; 3], LOW, 3.0, |_| false);
+        (speed, *ph.energy())
+    };
+    let (speed, slam) = brake(0.0);
+    let (_, ramp) = brake(4.0);
+    println!(
+        "swing at {speed:.2} rad/s; crossover relief slammed {:.1} kJ ({:.1} braking), ramped {:.1} kJ",
+        slam.line_relief_j / 1e3,
+        slam.swing_relief_braking_j / 1e3,
+        ramp.line_relief_j / 1e3
+    );
+    assert!(speed > 0.2, "{speed}");
+    for a in [slam, ramp] {
+        let by_joint: f64 = a.line_relief_by_joint_j.iter().sum();
+        assert!((by_joint - a.line_relief_j).abs() < 1e-6 * a.line_relief_j.max(1.0));
+        assert!(a.swing_relief_braking_j <= a.line_relief_by_joint_j[0] + 1e-9);
+    }
+    assert!(slam.line_relief_by_joint_j[1] == 0.0 && slam.line_relief_by_joint_j[2] == 0.0);
+    assert!(
+        slam.swing_relief_braking_j > 0.9 * slam.line_relief_j,
+        "{slam:?}"
+    );
+    assert!(slam.line_relief_j > 5e3, "{slam:?}");
+    assert!(ramp.line_relief_j < 0.5 * slam.line_relief_j, "{ramp:?}");
+}
+
 fn trajectory(dt: f64) -> Vec<[f64; 3]> {
     let mut t = tables();
     t.plant.sim.dt_s = dt;

@@ -583,8 +583,10 @@ impl Nmpc {
         for k in 0..JOINTS {
             // A positive opening drives the joint positive (as the PID's e = r - q does).
             let (qd, b) = (input.state[JOINTS + k], self.brake_by_closing[k]);
-            self.lo[k] = self.valve_min[k];
-            self.hi[k] = self.valve_max[k];
+            // The bounds are on the valve command; the GD works on the opening behind the
+            // dead zone, so it is bounded by their inverse images.
+            self.lo[k] = valve_to_opening(self.valve_min[k], self.dead_zone[k]);
+            self.hi[k] = valve_to_opening(self.valve_max[k], self.dead_zone[k]);
             if b > 0.0 && qd > b {
                 self.lo[k] = self.lo[k].max(0.0).min(self.hi[k]);
             } else if b > 0.0 && qd < -b {
@@ -962,7 +964,9 @@ impl Nmpc {
             } else {
                 1.0
             };
-            *v = opening_to_valve(*v, self.dead_zone[k] * fade);
+            // Clamped again after the map: the round trip may overshoot a bound by an ulp.
+            *v = opening_to_valve(*v, self.dead_zone[k] * fade)
+                .clamp(self.valve_min[k], self.valve_max[k]);
         }
         let engine_rpm = self.gear_rpm[gear.index()];
         for (k, &v) in valves.iter().enumerate() {

@@ -855,3 +855,47 @@ fn brake_by_closing_keeps_the_opening_on_the_side_of_a_fast_motion() {
         }
     }
 }
+
+/// `valve_min` / `valve_max` bound the valve command, after the dead-zone compensation: a far
+/// target saturates the command exactly at the bound, and never turns into an out-of-range
+/// error (it did while the bounds were applied to the opening before the map: with 0.5, the
+/// opening 0.5 became the command 0.6).
+#[test]
+fn valve_bounds_apply_to_the_compensated_command() {
+    let n = 10;
+    let step = [0.01f32, 0.01, -0.01];
+    let mut w = crate::model::synthetic::flow_model(n, step);
+    w.meta.valve_dead_zone = [0.2; JOINTS];
+    let mut cfg = ControllerConfig::for_dims(1, n, w.meta.hidden);
+    cfg.online.enabled = false;
+    cfg.nmpc.step_size = 20.0;
+    cfg.nmpc.valve_max = [0.5, 1.0, 0.3];
+    cfg.nmpc.valve_min = [-0.5, -0.4, -1.0];
+    let mut c = Nmpc::new(&cfg, &w).unwrap();
+    let target = [2.0f32, -2.0, -2.0];
+    let r_pos: Vec<f32> = (0..3 * n).map(|i| target[i % 3]).collect();
+    let r_vel = vec![0.0f32; 3 * n];
+    let mut last = None;
+    for k in 0..10u64 {
+        let input = TickInput {
+            now_ns: k * DT_NS,
+            state: [0.0; STATE_DIM],
+            applied: [0.0, 0.0, 0.0, 1150.0],
+            reference: Reference {
+                position_rad: &r_pos,
+                velocity_rad_s: &r_vel,
+            },
+        };
+        match c.step(&input) {
+            Ok(sol) => last = Some(sol.command),
+            Err(StepError::HistoryNotReady { .. }) => {}
+            Err(e) => panic!("tick {k}: {e}"),
+        }
+    }
+    let cmd = last.expect("the solver ran");
+    // Swing and boom saturate at their bounds (the boom towards -2 rad at its lower one);
+    // the arm, driven negative, stays inside [-1, 0.3].
+    assert_eq!(cmd.valves[0], 0.5, "{cmd:?}");
+    assert_eq!(cmd.valves[1], -0.4, "{cmd:?}");
+    assert!((-1.0..=0.3).contains(&cmd.valves[2]), "{cmd:?}");
+}

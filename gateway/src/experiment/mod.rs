@@ -194,6 +194,32 @@ fn task_table(rows: &[(String, &Metrics)]) -> String {
     s
 }
 
+/// Where the engine's energy went on each run (kJ), from the plant's energy account.
+fn energy_table(rows: &[(String, &RunResult)]) -> String {
+    let mut s = String::from(
+        "| controller | engine | pump hydraulic | meter-in | meter-out | swing crossover relief (braking) | other reliefs | friction | peak swing rate (rad/s) |\n|---|---|---|---|---|---|---|---|---|\n",
+    );
+    for (name, r) in rows {
+        let e = &r.energy;
+        let swing = e.line_relief_by_joint_j[0];
+        let other = e.relief_j + e.line_relief_j - swing;
+        let _ = writeln!(
+            s,
+            "| {name} | {:.1} | {:.1} | {:.1} | {:.1} | {:.1} ({:.1}) | {:.1} | {:.1} | {:.2} |",
+            e.pump_shaft_j / 1e3,
+            e.pump_hydraulic_j / 1e3,
+            e.meter_in_j / 1e3,
+            e.meter_out_j / 1e3,
+            swing / 1e3,
+            e.swing_relief_braking_j / 1e3,
+            other / 1e3,
+            e.friction_j / 1e3,
+            r.peak_swing_rate_rad_s,
+        );
+    }
+    s
+}
+
 fn joint_panels(runs: &[(String, &RunResult)], with_rpm: bool) -> Vec<Panel> {
     let names = ["swing", "boom", "arm"];
     let mut panels: Vec<Panel> = (0..3)
@@ -498,6 +524,14 @@ pub fn paper(opts: &Options) -> Result<Outcome, GatewayError> {
         md,
         "## d. Scrap handling with 1.5 t (figure \"grasp\")\n\n{}\n![grasp](grasp.png)\n",
         task_table(&rows)
+    );
+    let energy_rows: Vec<(String, &RunResult)> =
+        d_runs.iter().map(|(n, d)| (n.clone(), &d.run)).collect();
+    let _ = writeln!(
+        md,
+        "Where the engine's energy went (kJ, the plant's energy account; \"braking\" is the part \
+         booked while the house decelerates):\n\n{}",
+        energy_table(&energy_rows)
     );
     plots::panels_png(
         &opts.out.join("grasp.png"),

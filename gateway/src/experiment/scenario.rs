@@ -101,6 +101,10 @@ pub struct RunResult {
     pub flow_efficiency: f64,
     /// Pump shaft energy from the engine (J).
     pub engine_energy_j: f64,
+    /// The plant's whole energy account over the run (where the pump's energy went).
+    pub energy: plant::EnergyAccount,
+    /// The house's top speed (rad/s): its kinetic energy ends on the reliefs or the valve.
+    pub peak_swing_rate_rad_s: f64,
     /// Latched faults at the end.
     pub faults: Vec<&'static str>,
     /// The lockstep shell's task report (task runs only).
@@ -329,6 +333,7 @@ pub fn run(dir: &Path, spec: &RunSpec) -> Result<RunResult, GatewayError> {
         report = Some(rep);
     }
     let e = *sim.machine().physics().energy();
+    let peak_swing = collector.peak_swing_rate_rad_s;
     let faults = sim
         .gateway()
         .faults()
@@ -341,6 +346,8 @@ pub fn run(dir: &Path, spec: &RunSpec) -> Result<RunResult, GatewayError> {
         series: collector.series,
         flow_efficiency: e.efficiency(),
         engine_energy_j: e.pump_shaft_j,
+        energy: e,
+        peak_swing_rate_rad_s: peak_swing,
         faults,
         task: report,
         controller_failures,
@@ -358,6 +365,7 @@ struct Collector {
     u: [f64; 4],
     prediction: Option<Vec<f32>>,
     payload_kg: f64,
+    peak_swing_rate_rad_s: f64,
     series: Series,
 }
 
@@ -373,6 +381,7 @@ impl Collector {
             u: [0.0, 0.0, 0.0, f64::NAN],
             prediction: None,
             payload_kg: 0.0,
+            peak_swing_rate_rad_s: 0.0,
             series: Series::default(),
         }
     }
@@ -408,6 +417,9 @@ impl Collector {
                     return;
                 }
                 let t = self.elapsed_s(s.t_ns);
+                if s.x[3].is_finite() {
+                    self.peak_swing_rate_rad_s = self.peak_swing_rate_rad_s.max(s.x[3].abs());
+                }
                 let (r, rd) = match self.timed {
                     // The reference of this tick (the law saw r at t + period for step 1).
                     Some((delta, reverse_s, accel)) => {
