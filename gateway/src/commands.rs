@@ -209,6 +209,9 @@ pub fn run(
     } else {
         None
     };
+    for w in cfg.transport.batching_warnings(&cfg.sensors) {
+        tracing::warn!("{w}");
+    }
     // The previous run's latched faults and whether it ended cleanly (issue 13, finding 4).
     let state_path = cfg.state_file_path();
     let restored = persist::restore(&state_path);
@@ -413,6 +416,9 @@ pub fn check_config(path: &Path) -> Result<String, GatewayError> {
         "  period          {} ms\n  transport       {:?} {}\n",
         cfg.machine.period_ms, cfg.transport.kind, cfg.transport.interface
     ));
+    for w in cfg.transport.batching_warnings(&cfg.sensors) {
+        s.push_str(&format!("  WARNING         {w}\n"));
+    }
     if cfg.link.enabled {
         let key = cfg.resolve_path(&cfg.link.key_file);
         // An unusable key is a failed check (non-zero exit): `gateway run` would refuse it.

@@ -537,7 +537,7 @@ proptest::proptest! {
     }
 
     #[test]
-    fn telemetry_round_trip(q in proptest::array::uniform3(-10.0f32..10.0), faults in proptest::num::u32::ANY, seq_skip in 0u64..5) {
+    fn telemetry_round_trip(q in proptest::array::uniform3(-10.0f32..10.0), faults in proptest::num::u64::ANY, seq_skip in 0u64..5) {
         let mut tx = LinkSender::new(&key(), AuthSuite::HmacSha256, Direction::GatewayToStation, sid(3));
         let mut rx = LinkReceiver::new(&key(), AuthSuite::HmacSha256, Direction::GatewayToStation, LIMITS);
         let mut b = [0u8; MAX_PACKET_LEN];

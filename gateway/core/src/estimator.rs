@@ -32,6 +32,21 @@
 //! - sensors sampled at different instants are aligned to the tick instant, so the arm angle
 //!   (a difference of two sensors) has no skew.
 //!
+//! # Batched arrival (CAN over UDP)
+//! A transport without receive stamps (the cannelloni tunnel) hands over a datagram's frames
+//! one after the other at one handling time. cannelloni collects frames for up to its `-t`
+//! buffer timeout (100 ms by default) before it sends, so ten samples of one 10 ms sensor can
+//! share one arrival time: with those times the fit sees two or three distinct instants, its
+//! normal equations are near-singular and q̇, q̈ (and q, extrapolated to the tick) are
+//! garbage, and every sample after the first of a datagram looks like a jump in zero time.
+//! Samples of one sensor that arrive without a stamp within [`BATCH_GAP_NS`] of the one
+//! before are one **arrival group**: they are spread evenly over the interval since the
+//! previous group (for a periodic sensor: its sampling instants, shifted by the transmission
+//! delay), the newest at the group's arrival time, and the rate check judges each jump over
+//! that spacing. Rates then stay right (test `batched_arrival_keeps_rates_right`). The group
+//! size is in [`SensorSnapshot::batched`]: a sensor whose last group held several samples and
+//! then falls silent beyond its timeout trips `batched_arrival`, not `*_sensor_timeout`.
+//!
 //! An estimate is valid when its window holds at least `sensors.min_samples` samples and the
 //! newest is younger than the sensor's timeout.
 //!
@@ -55,6 +70,57 @@ use drivers::units::{DEG, MS};
 /// Samples kept per channel: 640 ms at 100 Hz, more than any window allowed (≤ 1 s needs
 /// ≤ 100 at 100 Hz; windows are capped by this count, oldest dropped first).
 const CAP: usize = 64;
+
+/// Two samples of one sensor without a receive stamp handled at most this far apart arrived
+/// together (one datagram, one backlog). Every sensor here sends at 10 ms or slower, so two
+/// genuine arrivals are never this close; a datagram's frames are handled within
+/// microseconds (2 ms leaves room for a preempted handler).
+pub const BATCH_GAP_NS: u64 = 2 * MS;
+
+/// The arrival group a channel's newest samples belong to (see the module docs).
+#[derive(Debug, Clone, Copy, Default)]
+struct Group {
+    /// Arrival time of the group (its first sample's handling time).
+    arrival_ns: u64,
+    /// Handling time of its newest sample.
+    last_ns: u64,
+    /// Samples in it.
+    len: u32,
+    /// Arrival time of the group before it.
+    prev_arrival_ns: Option<u64>,
+}
+
+impl Group {
+    /// Files a sample handled at `now_ns` (no receive stamp). Returns `Some((spacing_ns,
+    /// judge_ns))` when it joins the current group: the caller re-spaces the group's samples
+    /// `spacing_ns` apart and judges the jump from the previous one over `judge_ns`. `None`
+    /// when it starts a new group.
+    fn join(&mut self, now_ns: u64, max_spacing_ns: u64) -> Option<(u64, u64)> {
+        if self.len > 0 && now_ns.saturating_sub(self.last_ns) <= BATCH_GAP_NS {
+            self.len += 1;
+            self.last_ns = now_ns;
+            // Spread over the interval since the group before (after a long silence: at most
+            // `max_spacing_ns` apart). A first group has no interval: its samples keep one
+            // time (the fit cannot use them: no estimate from it alone), and their jumps are
+            // judged over the widest spacing, since nothing says they were close in time.
+            return Some(self.prev_arrival_ns.map_or((0, max_spacing_ns), |p| {
+                let s =
+                    (self.arrival_ns.saturating_sub(p) / u64::from(self.len)).min(max_spacing_ns);
+                (s, s)
+            }));
+        }
+        self.prev_arrival_ns = (self.len > 0).then_some(self.arrival_ns);
+        self.arrival_ns = now_ns;
+        self.last_ns = now_ns;
+        self.len = 1;
+        None
+    }
+
+    /// A sample with a receive stamp ends any group.
+    fn stamped(&mut self) {
+        *self = Self::default();
+    }
+}
 
 /// Samples of one channel, newest last.
 #[derive(Debug, Clone, Copy)]
@@ -80,6 +146,15 @@ impl Ring {
         self.v[self.next] = v;
         self.next = (self.next + 1) % CAP;
         self.len = (self.len + 1).min(CAP);
+    }
+
+    /// Re-times the newest `k` samples (an arrival group) `spacing_ns` apart, the newest at
+    /// `newest_ns`.
+    fn respace(&mut self, k: usize, newest_ns: u64, spacing_ns: u64) {
+        for j in 0..k.min(self.len) {
+            let i = (self.next + CAP - 1 - j) % CAP;
+            self.t[i] = newest_ns.saturating_sub(j as u64 * spacing_ns);
+        }
     }
 
     fn newest(&self) -> Option<(u64, f64)> {
@@ -180,6 +255,7 @@ struct Slope {
     faults: [Fault; 3],
     /// Samples in a row bit-identical to the one before.
     identical: u32,
+    group: Group,
 }
 
 /// The swing channel.
@@ -192,6 +268,7 @@ struct Swing {
     speed_field_rad_s: f64,
     /// Samples in a row bit-identical to the one before.
     identical: u32,
+    group: Group,
 }
 
 /// The estimate at one tick.
@@ -262,6 +339,7 @@ impl Estimator {
             roll_rad: None,
             faults,
             identical: 0,
+            group: Group::default(),
         };
         Self {
             boom: slope(
@@ -294,6 +372,7 @@ impl Estimator {
                 timeout_ns: u64::from(s.swing_timeout_ms) * MS,
                 speed_field_rad_s: 0.0,
                 identical: 0,
+                group: Group::default(),
             },
             v_window_ns: u64::from(s.velocity_window_ms) * MS,
             a_window_ns: u64::from(s.acceleration_window_ms) * MS,
@@ -331,16 +410,19 @@ impl Estimator {
         }
     }
 
+    /// The jump from the newest stored sample to `v`, judged over `dt_ns` (`None`: from the
+    /// newest sample's time to `t`).
     fn rate_check(
         &self,
         ring: &Ring,
         t: u64,
+        dt_ns: Option<u64>,
         v: f64,
         max_rate: f64,
         fault: Fault,
     ) -> Result<(), SampleFault> {
         if let Some((tp, vp)) = ring.newest() {
-            let dt = t.saturating_sub(tp) as f64 * 1e-9;
+            let dt = dt_ns.unwrap_or_else(|| t.saturating_sub(tp)) as f64 * 1e-9;
             let allowed = self.rate_margin * max_rate * dt + self.jump_noise_rad;
             let jump = (v - vp).abs();
             if !(jump <= allowed) {
@@ -396,7 +478,13 @@ impl Estimator {
                 } / DEG,
             });
         }
-        self.rate_check(&ch.ring, t, p, ch.max_rate_rad_s, rate)?;
+        let mut group = ch.group;
+        let joined = arrival_group(&mut group, &ch.ring, now_ns, kernel_ts_ns, ch.timeout_ns);
+        let (t, dt) = match joined {
+            Some((anchor, _, judge)) => (anchor, Some(judge)),
+            None => (t, None),
+        };
+        self.rate_check(&ch.ring, t, dt, p, ch.max_rate_rad_s, rate)?;
         let roll = r.roll.usable();
         let ch = match sensor {
             Inclinometer::Boom => &mut self.boom,
@@ -404,6 +492,10 @@ impl Estimator {
         };
         ch.identical = identical_run(&ch.ring, p, ch.identical);
         ch.ring.push(t, p);
+        if let Some((anchor, spacing, _)) = joined {
+            ch.ring.respace(group.len as usize, anchor, spacing);
+        }
+        ch.group = group;
         ch.roll_rad = roll;
         Ok(())
     }
@@ -418,7 +510,7 @@ impl Estimator {
         kernel_ts_ns: Option<u64>,
         r: &SwingReading,
     ) -> Result<(), SampleFault> {
-        let t = self.sample_time(now_ns, kernel_ts_ns);
+        let mut t = self.sample_time(now_ns, kernel_ts_ns);
         if !r.is_ok() {
             return Err(SampleFault {
                 fault: Fault::SwingSensorInvalid,
@@ -429,9 +521,22 @@ impl Estimator {
         // Unwrap on a copy: a rejected sample must not move the turn count.
         let mut unwrap = self.swing.unwrap;
         let angle = unwrap.update(r.raw.position_counts);
+        let mut group = self.swing.group;
+        let joined = arrival_group(
+            &mut group,
+            &self.swing.ring,
+            now_ns,
+            kernel_ts_ns,
+            self.swing.timeout_ns,
+        );
+        let mut dt = None;
+        if let Some((anchor, _, judge)) = joined {
+            (t, dt) = (anchor, Some(judge));
+        }
         self.rate_check(
             &self.swing.ring,
             t,
+            dt,
             angle,
             self.swing.max_rate_rad_s,
             Fault::SwingSensorRate,
@@ -439,6 +544,10 @@ impl Estimator {
         self.swing.unwrap = unwrap;
         self.swing.identical = identical_run(&self.swing.ring, angle, self.swing.identical);
         self.swing.ring.push(t, angle);
+        if let Some((anchor, spacing, _)) = joined {
+            self.swing.ring.respace(group.len as usize, anchor, spacing);
+        }
+        self.swing.group = group;
         self.swing.speed_field_rad_s = r.speed_rad_s;
         Ok(())
     }
@@ -475,6 +584,11 @@ impl Estimator {
                 self.swing.identical,
                 self.boom.identical,
                 self.arm.identical,
+            ],
+            batched: [
+                self.swing.group.len,
+                self.boom.group.len,
+                self.arm.group.len,
             ],
         }
     }
@@ -565,6 +679,30 @@ pub struct SensorSnapshot {
     /// sensor `[swing encoder, boom inclinometer, arm inclinometer]` (a frozen sensor repeats
     /// its last value; a live one moving shows noise and motion).
     pub identical: [u32; 3],
+    /// Samples in each sensor's newest arrival group `[swing, boom, arm]` (0 or 1: they arrive
+    /// one by one, or with receive stamps; more: several shared one arrival, see the module
+    /// docs).
+    pub batched: [u32; 3],
+}
+
+/// Files a sample in its channel's arrival group (module docs, *Batched arrival*). A sample
+/// with a receive stamp has its own time and ends any group. Returns `(anchor_ns, spacing_ns,
+/// judge_ns)` when it joins the group whose newest sample sits at `anchor_ns` in `ring`
+/// ([`Group::join`]).
+fn arrival_group(
+    group: &mut Group,
+    ring: &Ring,
+    now_ns: u64,
+    kernel_ts_ns: Option<u64>,
+    timeout_ns: u64,
+) -> Option<(u64, u64, u64)> {
+    if kernel_ts_ns.is_some() {
+        group.stamped();
+        return None;
+    }
+    let (spacing, judge) = group.join(now_ns, timeout_ns / 2)?;
+    let anchor = ring.newest().map_or(now_ns, |(t, _)| t);
+    Some((anchor, spacing, judge))
 }
 
 /// The run of bit-identical samples after adding `v` to `ring`: the decode is deterministic,

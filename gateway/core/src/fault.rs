@@ -79,11 +79,17 @@ pub enum Fault {
     /// The persisted safety state (`safety.state_file`) could not be read, parsed or
     /// written: at start the gateway cannot know what was latched, so it comes up faulted.
     StateFile = 31,
+    /// A sensor fell silent for longer than its timeout while its last samples had arrived
+    /// together (several frames of one sensor in one tunnel datagram, one arrival time): the
+    /// CAN-over-UDP tunnel batches longer than the sensor timeouts allow (cannelloni's `-t`
+    /// buffer timeout, 100 ms by default), not a dead sensor. Named apart from the
+    /// `*_sensor_timeout` faults so the fix (a shorter `-t`) is plain.
+    BatchedArrival = 32,
 }
 
 impl Fault {
     /// Every fault, in bit order.
-    pub const ALL: [Fault; 32] = [
+    pub const ALL: [Fault; 33] = [
         Self::BoomSensorTimeout,
         Self::ArmSensorTimeout,
         Self::SwingSensorTimeout,
@@ -116,11 +122,12 @@ impl Fault {
         Self::ForeignCommander,
         Self::UncleanShutdown,
         Self::StateFile,
+        Self::BatchedArrival,
     ];
 
     /// Its bit in [`FaultSet::bits`].
     #[must_use]
-    pub const fn bit(self) -> u32 {
+    pub const fn bit(self) -> u64 {
         1 << (self as u8)
     }
 
@@ -160,6 +167,7 @@ impl Fault {
             Self::ForeignCommander => "foreign_commander",
             Self::UncleanShutdown => "unclean_shutdown",
             Self::StateFile => "state_file",
+            Self::BatchedArrival => "batched_arrival",
         }
     }
 
@@ -172,7 +180,7 @@ impl Fault {
 
 /// Names of the fault bits set in `bits`.
 #[must_use]
-pub fn fault_names(bits: u32) -> Vec<&'static str> {
+pub fn fault_names(bits: u64) -> Vec<&'static str> {
     Fault::ALL
         .iter()
         .filter(|f| bits & f.bit() != 0)
@@ -188,7 +196,7 @@ impl core::fmt::Display for Fault {
 
 /// A set of faults.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default)]
-pub struct FaultSet(u32);
+pub struct FaultSet(u64);
 
 impl FaultSet {
     /// No fault.
@@ -196,7 +204,7 @@ impl FaultSet {
 
     /// The raw bits.
     #[must_use]
-    pub const fn bits(self) -> u32 {
+    pub const fn bits(self) -> u64 {
         self.0
     }
 

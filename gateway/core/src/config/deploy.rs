@@ -270,9 +270,48 @@ pub struct TransportConfig {
     /// Tunnel: the cab computer's UDP address.
     #[serde(default)]
     pub tunnel_peer: Option<String>,
+    /// Tunnel: the buffer timeout the peer's cannelloni runs with (its `-t`, µs): how long it
+    /// may hold a frame before it sends the datagram. Absent: cannelloni's default, 100000.
+    /// Only compared with the sensor timeouts ([`TransportConfig::batching_warnings`]).
+    #[serde(default)]
+    pub tunnel_buffer_timeout_us: Option<u32>,
 }
 
+/// cannelloni's default `-t` (µs).
+pub const CANNELLONI_DEFAULT_TIMEOUT_US: u32 = 100_000;
+
 impl TransportConfig {
+    /// The tunnel's batching against the sensor timeouts: one line per timeout it can break
+    /// (empty for other transports). A frame can wait up to `-t` in cannelloni's buffer, so
+    /// a sensor's frames can arrive as far apart as `-t` plus its period, several to one
+    /// datagram; a timeout below twice `-t` then calls a live sensor dead (`batched_arrival`).
+    #[must_use]
+    pub fn batching_warnings(&self, sensors: &super::SensorsConfig) -> Vec<String> {
+        if self.kind != TransportKind::UdpTunnel {
+            return Vec::new();
+        }
+        let (t_us, said) = match self.tunnel_buffer_timeout_us {
+            Some(t) => (t, "transport.tunnel_buffer_timeout_us"),
+            None => (CANNELLONI_DEFAULT_TIMEOUT_US, "cannelloni's default -t (transport.tunnel_buffer_timeout_us absent)"),
+        };
+        let t_ms = f64::from(t_us) / 1000.0;
+        [
+            ("sensors.boom_timeout_ms", sensors.boom_timeout_ms),
+            ("sensors.arm_timeout_ms", sensors.arm_timeout_ms),
+            ("sensors.swing_timeout_ms", sensors.swing_timeout_ms),
+            ("sensors.engine_timeout_ms", sensors.engine_timeout_ms),
+            ("sensors.valve_feedback_timeout_ms", sensors.valve_feedback_timeout_ms),
+        ]
+        .into_iter()
+        .filter(|(_, to)| 2.0 * t_ms >= f64::from(*to))
+        .map(|(name, to)| {
+            format!(
+                "the tunnel batches frames for up to {t_ms} ms ({said} = {t_us} µs), against {name} = {to}:                  a live sensor's frames arrive up to {t_ms} ms apart, several to one datagram, and trip                  batched_arrival. Run cannelloni with -t 1000 (1 ms) and set tunnel_buffer_timeout_us = 1000                  (README, \"CAN over UDP with cannelloni\")"
+            )
+        })
+        .collect()
+    }
+
     pub(crate) fn validate(&self) -> Result<(), ConfigError> {
         let ok_name = !self.interface.is_empty()
             && self.interface.len() <= 15
@@ -285,6 +324,15 @@ impl TransportConfig {
                 "transport.interface",
                 &self.interface,
                 "must be 1 to 15 characters [A-Za-z0-9_.-] (a Linux interface name)",
+            ));
+        }
+        if let Some(t) = self.tunnel_buffer_timeout_us
+            && t > 10_000_000
+        {
+            return Err(ConfigError::field(
+                "transport.tunnel_buffer_timeout_us",
+                t,
+                "must be at most 10000000 (10 s; cannelloni's -t, µs)",
             ));
         }
         if self.kind == TransportKind::UdpTunnel {

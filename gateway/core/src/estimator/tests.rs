@@ -285,3 +285,121 @@ fn kernel_timestamps_and_latency_are_used_when_configured() {
         .unwrap();
     assert_eq!(e.last_sample_ns()[1], Some(5 * S));
 }
+
+/// Issue 14: cannelloni with its default `-t 100000` delivers ten 10 ms samples of a sensor in
+/// one datagram, handled microseconds apart with no receive stamp. The arrival groups are
+/// re-spaced over the interval since the previous datagram, so the rates stay right (within
+/// what the 11 ms transport delay of the newest sample costs), no jump counts as a rate fault,
+/// and the snapshot reports the group size the supervisor names `batched_arrival` by.
+#[test]
+fn batched_arrival_keeps_rates_right() {
+    let c = cfg();
+    let map = BusMap::new(c.bus).unwrap();
+    let mut e = estimator(&c);
+    let ob = c.sensors.boom_mount_offset_deg * DEG;
+    // Boom 0.3 + 0.3 t + 0.2 t² (q̈ = 0.4), swing 1.0 rad/s (a 10 ms step is 0.57°, more than
+    // the 0.5° jump allowance over zero time).
+    let boom = |t: f64| 0.3 + 0.3 * t + 0.2 * t * t;
+    let swing = |t: f64| 1.0 * t;
+    const LATENCY_NS: u64 = 1_000_000;
+    let mut checked = 0;
+    for k in 0..12u64 {
+        // Datagram k holds samples 10k..10k+9 (taken every 10 ms) and arrives 1 ms after the
+        // last one was taken; its frames are handled 5 µs apart.
+        let arrival = (10 * k + 9) * 10_000_000 + LATENCY_NS;
+        for j in 0..10u64 {
+            let i = 10 * k + j;
+            let t = i as f64 * 0.01;
+            let now = arrival + j * 5_000;
+            e.on_slope(
+                Inclinometer::Boom,
+                now,
+                None,
+                &slope_frame(&map, Inclinometer::Boom, boom(t) + ob),
+            )
+            .unwrap_or_else(|f| panic!("boom sample {i} rejected: {f:?}"));
+            let sf = map.encode_swing(swing(t), 1.0, EncoderStatus::Ok);
+            let drivers::BusMessage::Swing(sr) = map.classify(&sf).unwrap() else {
+                panic!()
+            };
+            e.on_swing(now, None, &sr)
+                .unwrap_or_else(|f| panic!("swing sample {i} rejected: {f:?}"));
+        }
+        assert_eq!(e.snapshot().batched, [10, 10, 0], "group sizes");
+        if k == 0 {
+            // The first datagram has no interval to spread over: no estimate from it alone.
+            assert!(!e.estimate(arrival + 5_000_000).valid[1]);
+            continue;
+        }
+        // Ticks 5, 25 and 45 ms after the datagram (at 55 ms the boom is 50 ms stale).
+        for dt_ms in [5u64, 25, 45] {
+            let tick = arrival + dt_ms * 1_000_000;
+            let est = e.estimate(tick);
+            assert!(est.valid[0] && est.valid[1], "k {k} +{dt_ms} ms: {est:?}");
+            // The newest sample is stamped at its arrival, 1 ms after it was taken, and its
+            // predecessors 10 ms apart before it: the estimate lags the truth by 1 ms.
+            let t_true = (tick - LATENCY_NS) as f64 * 1e-9;
+            let qd_want = 0.3 + 0.4 * t_true;
+            assert!(
+                (est.qd[1] - qd_want).abs() < 2e-3,
+                "k {k} +{dt_ms} ms: boom q̇ {} want {qd_want}",
+                est.qd[1]
+            );
+            // q̈'s 200 ms window still holds the first datagram (one time) right after it.
+            assert!(
+                k < 3 || (est.qdd[1] - 0.4).abs() < 0.05,
+                "k {k} +{dt_ms} ms: boom q̈ {}",
+                est.qdd[1]
+            );
+            assert!(
+                (est.q[1] - boom(t_true)).abs() < 1e-4,
+                "k {k} +{dt_ms} ms: boom q {} want {}",
+                est.q[1],
+                boom(t_true)
+            );
+            // The encoder's 0.38 mrad counts, extrapolated up to 45 ms past a 50 ms stretch
+            // (as at any tick that late: the age the batching costs, not the spacing).
+            let tol = if dt_ms < 45 { 0.02 } else { 0.08 };
+            assert!(
+                (est.qd[0] - 1.0).abs() < tol,
+                "k {k} +{dt_ms} ms: swing q̇ {}",
+                est.qd[0]
+            );
+            checked += 1;
+        }
+    }
+    assert_eq!(checked, 33);
+    // Silent beyond the timeout after batched arrivals: the supervisor names the batching.
+    let last = (10 * 11 + 9) * 10_000_000 + LATENCY_NS;
+    let sup = crate::safety::Supervisor::new(&c);
+    let trip = sup
+        .liveness(last + 60_000_000, &e.snapshot(), [None; 3])
+        .expect("a trip 60 ms after the last datagram");
+    assert_eq!(trip.fault, Fault::BatchedArrival, "{trip:?}");
+    // The same silence after samples that arrived one by one is a plain sensor timeout.
+    let mut single = estimator(&c);
+    for i in 0..10u64 {
+        single
+            .on_slope(
+                Inclinometer::Boom,
+                i * 10_000_000,
+                None,
+                &slope_frame(&map, Inclinometer::Boom, 0.3 + ob),
+            )
+            .unwrap();
+    }
+    assert_eq!(single.snapshot().batched[1], 1);
+    let trip = sup
+        .liveness(90_000_000 + 60_000_000, &single.snapshot(), [None; 3])
+        .unwrap();
+    assert_eq!(trip.fault, Fault::BoomSensorTimeout, "{trip:?}");
+    // A stamped sample (SocketCAN) has its own time and ends the group.
+    e.on_slope(
+        Inclinometer::Boom,
+        last + 10_000_000,
+        Some(last + 9_000_000),
+        &slope_frame(&map, Inclinometer::Boom, boom(1.2) + ob),
+    )
+    .unwrap();
+    assert_eq!(e.snapshot().batched[1], 0);
+}

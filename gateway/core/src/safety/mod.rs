@@ -6,6 +6,7 @@
 //! | requirement | check | config |
 //! |---|---|---|
 //! | sensor liveness per device | newest accepted frame age | `sensors.*_timeout_ms` |
+//! | batched arrival (CAN over UDP) | a sensor whose last samples shared one arrival and that is then silent beyond its timeout trips `batched_arrival` instead of `*_sensor_timeout` ([`crate::estimator`], *Batched arrival*) | `sensors.*_timeout_ms`, `transport.tunnel_buffer_timeout_us` (check-config) |
 //! | plausibility: FOM / not available / status | per frame ([`crate::estimator`]) | – |
 //! | plausibility: range | per frame | `safety.{boom,arm}_pitch_range_deg` |
 //! | plausibility: rate vs actuator speed | per frame | `safety.rate_margin`, `jump_noise_deg`, `machine.max_speed_deg_s` |
@@ -336,8 +337,15 @@ impl Supervisor {
             if let Some(t) = s[j] {
                 let age = now_ns.saturating_sub(t);
                 if age > self.timeouts_ns[j] {
+                    // Its last samples came several to one arrival: a tunnel batching longer
+                    // than the timeout, named as such (the estimator's *Batched arrival*).
+                    let fault = if est.batched[j] > 1 {
+                        Fault::BatchedArrival
+                    } else {
+                        faults[j]
+                    };
                     return Some(Trip::new(
-                        faults[j],
+                        fault,
                         age as f64 * 1e-6,
                         self.timeouts_ns[j] as f64 * 1e-6,
                     ));

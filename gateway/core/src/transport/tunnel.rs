@@ -6,7 +6,10 @@
 //! hands out one at a time, so `recv` stays cancel-safe. Only datagrams from the configured
 //! peer are accepted; others are counted and dropped (the tunnel has no authentication, so
 //! this is the least it can do). Frames carry no kernel timestamp: cannelloni does not convey
-//! one (cannelloni issue #39). Sending: the frames of one tick are batched into one datagram
+//! one (cannelloni issue #39). A datagram holding several frames with one id is *batched*: the
+//! peer held them (cannelloni's `-t` buffer timeout, 100 ms by default) and they all arrive at
+//! once; it is counted, and the first is reported with the fix (the estimator re-spaces such
+//! samples and the supervisor names a resulting silence `batched_arrival`). Sending: the frames of one tick are batched into one datagram
 //! and sent by [`TunnelPort::flush`] without waiting.
 
 use std::io;
@@ -41,6 +44,8 @@ pub struct TunnelCounters {
     pub sequence_gaps: u64,
     /// Datagrams not sent because the socket buffer was full.
     pub tx_dropped: u64,
+    /// Datagrams holding more than one frame with the same id (a batching peer).
+    pub batched_datagrams: u64,
 }
 
 /// A bound tunnel endpoint.
@@ -169,6 +174,19 @@ impl TunnelPort {
                 self.counters.bad_frames += s.skipped as u64;
                 self.pending_len = s.decoded;
                 self.pending_pos = 0;
+                if let Some((id, n)) = repeated_id(&self.pending[..s.decoded]) {
+                    self.counters.batched_datagrams += 1;
+                    if self.counters.batched_datagrams == 1 {
+                        tracing::warn!(
+                            bus = %self.name,
+                            peer = %self.peer,
+                            "CAN tunnel: {n} frames with id {id:#x} in one datagram: the peer batches \
+                             (cannelloni's -t buffer timeout, 100000 µs by default), so each sensor \
+                             arrives in bursts; run cannelloni with -t 1000 (README, \"CAN over UDP \
+                             with cannelloni\")"
+                        );
+                    }
+                }
                 if s.skipped > 0 {
                     return Some(RxEvent::Unsupported);
                 }
@@ -225,5 +243,27 @@ impl TunnelPort {
                 false
             }
         }
+    }
+}
+
+/// The first id that occurs more than once in `frames`, with its count. At most 294 frames
+/// (quadratic, no allocation): a few thousand comparisons per datagram.
+fn repeated_id(frames: &[CanFrame]) -> Option<(u32, usize)> {
+    frames.iter().enumerate().find_map(|(i, f)| {
+        let n = 1 + frames[i + 1..].iter().filter(|g| g.id() == f.id()).count();
+        (n > 1).then_some((f.id(), n))
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn repeated_ids_are_found() {
+        let f = |id| CanFrame::new_extended(id, &[1]).unwrap();
+        assert_eq!(repeated_id(&[f(1), f(2), f(3)]), None);
+        assert_eq!(repeated_id(&[f(1), f(2), f(1), f(1)]), Some((1, 3)));
+        assert_eq!(repeated_id(&[]), None);
     }
 }
