@@ -14,7 +14,7 @@ t_all=$(date +%s)
 export CARGO_INCREMENTAL="${CARGO_INCREMENTAL:-0}"
 
 need=()
-for p in user-mode-linux kmod iproute2 can-utils gcc libc6-dev fonts-dejavu-core; do
+for p in user-mode-linux kmod iproute2 can-utils gcc libc6-dev fonts-dejavu-core cmake g++; do
   dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q 'install ok installed' || need+=("$p")
 done
 if [ "${#need[@]}" -gt 0 ]; then
@@ -24,7 +24,7 @@ if [ "${#need[@]}" -gt 0 ]; then
   $SUDO env DEBIAN_FRONTEND=noninteractive apt-get update -qq
   $SUDO env DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends "${need[@]}"
 else
-  step "apt packages present: user-mode-linux kmod iproute2 can-utils gcc libc6-dev fonts-dejavu-core"
+  step "apt packages present: user-mode-linux kmod iproute2 can-utils gcc libc6-dev fonts-dejavu-core cmake g++"
 fi
 
 step "free disk: $(df -h --output=avail . | tail -1 | tr -d ' ') (a clean run fills target/ with about 3.6 GB)"

@@ -797,6 +797,40 @@ mod tests {
         assert!(e.contains("chmod"), "{e}");
         let _ = std::fs::remove_dir_all(&dir);
     }
+    /// Issue 14: check-config compares the tunnel's batching (cannelloni's `-t`) with the
+    /// sensor timeouts: its default 100 ms against the shipped 50 ms warns, 1 ms does not.
+    #[test]
+    fn check_config_warns_when_the_tunnel_batches_longer_than_the_sensor_timeouts() {
+        let dir = std::env::temp_dir().join(format!("gw-checktunnel-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let configs = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs");
+        let write = |extra: &str| {
+            let cfg = dir.join("gw.toml");
+            std::fs::write(
+                &cfg,
+                format!(
+                    "include = \"{}\"\n[link]\nenabled = false\n[transport]\nkind = \"udp_tunnel\"\ntunnel_listen = \"127.0.0.1:20000\"\ntunnel_peer = \"127.0.0.1:20001\"\n{extra}",
+                    configs.join("excavator-22t.toml").display()
+                ),
+            )
+            .unwrap();
+            check_config(&cfg).unwrap()
+        };
+        let r = write("");
+        assert!(
+            r.contains("WARNING") && r.contains("sensors.boom_timeout_ms = 50"),
+            "{r}"
+        );
+        assert!(
+            r.contains("batched_arrival") && r.contains("-t 1000"),
+            "{r}"
+        );
+        let r = write("tunnel_buffer_timeout_us = 30000\n");
+        assert!(r.contains("WARNING"), "30 ms against 50 ms: {r}");
+        let r = write("tunnel_buffer_timeout_us = 1000\n");
+        assert!(!r.contains("WARNING"), "{r}");
+        let _ = std::fs::remove_dir_all(&dir);
+    }
     /// Issue 13, finding 4: check-config says what a run would restore.
     #[test]
     fn check_config_reports_the_state_file() {

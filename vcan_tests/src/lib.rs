@@ -91,6 +91,66 @@ long ptrace(enum __ptrace_request req, ...) {
 }
 "#;
 
+/// The vendored cannelloni release the tunnel test runs (`third_party/`, GPL-2.0).
+pub const CANNELLONI_SRC: &str = "third_party/cannelloni-2.1.2";
+
+/// Builds cannelloni from [`CANNELLONI_SRC`] under `target_dir/cannelloni-build` (cmake, g++;
+/// about 15 s once, then reused while the binary is newer than every source file) and returns
+/// the binary. SCTP is off (the tunnel is UDP; lksctp-tools is not needed). gcc 12 reports a
+/// `-Wrestrict` false positive in upstream's code, which its `-Werror` would turn into a
+/// failure: that one warning stays a warning, the source stays as released.
+///
+/// # Errors
+/// cmake or the compiler missing (the message names the apt packages) or failing.
+pub fn build_cannelloni(repo: &Path, target_dir: &Path) -> Result<PathBuf> {
+    let src = repo.join(CANNELLONI_SRC);
+    let build = target_dir.join("cannelloni-build");
+    let exe = build.join("cannelloni");
+    let newest_src = fs::read_dir(&src)
+        .with_context(|| format!("the vendored cannelloni source {}", src.display()))?
+        .filter_map(|e| e.ok()?.metadata().ok()?.modified().ok())
+        .max();
+    let built = fs::metadata(&exe).and_then(|m| m.modified()).ok();
+    if let (Some(b), Some(s)) = (built, newest_src)
+        && b >= s
+    {
+        return Ok(exe);
+    }
+    let run = |args: &[&std::ffi::OsStr], what: &str| -> Result<()> {
+        let out = Command::new("cmake").args(args).output().with_context(|| {
+            format!("running cmake to {what} (install it: apt-get install cmake g++)")
+        })?;
+        if !out.status.success() {
+            bail!(
+                "cmake failed to {what}:\n{}{}",
+                String::from_utf8_lossy(&out.stdout),
+                String::from_utf8_lossy(&out.stderr)
+            );
+        }
+        Ok(())
+    };
+    run(
+        &[
+            "-S".as_ref(),
+            src.as_os_str(),
+            "-B".as_ref(),
+            build.as_os_str(),
+            "-DSCTP_SUPPORT=OFF".as_ref(),
+            "-DCMAKE_BUILD_TYPE=Release".as_ref(),
+            "-DCMAKE_CXX_FLAGS=-Wno-error=restrict".as_ref(),
+        ],
+        "configure cannelloni",
+    )?;
+    run(
+        &["--build".as_ref(), build.as_os_str(), "-j2".as_ref()],
+        "build cannelloni",
+    )?;
+    if !exe.exists() {
+        bail!("the cannelloni build produced no {}", exe.display());
+    }
+    Ok(exe)
+}
+
 /// One test executable built by cargo.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct TestBinary {

@@ -683,7 +683,7 @@ fn fault_matrix_on_vcan0() {
         &timing,
         &Extra {
             safety: state_line.clone(),
-            logging: String::new(),
+            ..Extra::default()
         },
     );
     let small = dir.join("small-disk");
@@ -697,6 +697,7 @@ fn fault_matrix_on_vcan0() {
         &Extra {
             safety: state_line,
             logging: format!("dir = \"{}\"\nmin_free_mb = 8\n", small.display()),
+            ..Extra::default()
         },
     );
     let gateway = start_gateway(&dir, &cfg_a);

@@ -92,6 +92,14 @@ fn main() -> Result<()> {
     // Test binaries find `plant` and `gateway` here, on the host and inside UML alike.
     // SAFETY: single-threaded at this point; nothing else reads the environment concurrently.
     unsafe { std::env::set_var("EXCAVATOR_BIN_DIR", &bin_dir) };
+    // The tunnel test runs the real cannelloni (vendored source, built once under target/).
+    let repo = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..");
+    let cannelloni = vcan_tests::build_cannelloni(&repo, &target_dir)
+        .context("building cannelloni for the tunnel test")?
+        .canonicalize()?;
+    println!("vcan-runner: cannelloni {}", cannelloni.display());
+    // SAFETY: as above.
+    unsafe { std::env::set_var("CANNELLONI_BIN", &cannelloni) };
     if let Some(r) = &args.report {
         // Absolute: the tests run from their own directory, inside UML as well.
         let abs = std::path::absolute(r).context("the report path")?;
@@ -115,6 +123,7 @@ fn main() -> Result<()> {
                 "VCAN_TESTS_JSON",
                 "EXCAVATOR_BIN_DIR",
                 "VCAN_REPORT",
+                "CANNELLONI_BIN",
             ]
             .iter()
             .filter_map(|k| std::env::var(k).ok().map(|v| (k.to_string(), v)))

@@ -538,6 +538,8 @@ pub struct Extra {
     pub safety: String,
     /// Into `[logging]`; `dir` here replaces the default `<dir>/logs`.
     pub logging: String,
+    /// Into `[transport]` (over the bench file's SocketCAN on vcan0).
+    pub transport: String,
 }
 
 /// [`gateway_config`] with extra keys, written to `dir/<name>.toml`; the key file is made once
@@ -567,11 +569,12 @@ pub fn gateway_config_with(
     // shipped model is named absolutely.
     let models = repo().join("configs/models");
     let text = format!(
-        "include = \"{}\"\n\n[controller]\nmode = \"{controller}\"\n\n[controller.model]\nweights_path = \"{}\"\nmetadata_path = \"{}\"\n\n[link]\nenabled = true\nlisten = \"{GATEWAY_LINK}\"\npeer = \"{STATION_LINK}\"\nkey_file = \"{}\"\n\n[logging]\nenabled = true\n{log_dir}{}{}",
+        "include = \"{}\"\n\n[controller]\nmode = \"{controller}\"\n\n[controller.model]\nweights_path = \"{}\"\nmetadata_path = \"{}\"\n\n[link]\nenabled = true\nlisten = \"{GATEWAY_LINK}\"\npeer = \"{STATION_LINK}\"\nkey_file = \"{}\"\n\n[transport]\n{}\n[logging]\nenabled = true\n{log_dir}{}{}",
         repo().join("configs/bench-vcan.toml").display(),
         models.join("ssmp.safetensors").display(),
         models.join("ssmp.json").display(),
         key.display(),
+        extra.transport,
         extra.logging,
         timing.overlay(&extra.safety),
     );

@@ -292,7 +292,10 @@ impl TransportConfig {
         }
         let (t_us, said) = match self.tunnel_buffer_timeout_us {
             Some(t) => (t, "transport.tunnel_buffer_timeout_us"),
-            None => (CANNELLONI_DEFAULT_TIMEOUT_US, "cannelloni's default -t (transport.tunnel_buffer_timeout_us absent)"),
+            None => (
+                CANNELLONI_DEFAULT_TIMEOUT_US,
+                "cannelloni's default -t (transport.tunnel_buffer_timeout_us absent)",
+            ),
         };
         let t_ms = f64::from(t_us) / 1000.0;
         [

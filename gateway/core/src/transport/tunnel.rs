@@ -1,6 +1,7 @@
 //! CAN over UDP in the cannelloni datagram format (the drivers' codec), so a stock
-//! `cannelloni -I can0 -R <gateway> -r <port> -l <port>` on the cab computer bridges the
-//! machine bus to a gateway running elsewhere.
+//! `cannelloni -I can0 -R <gateway> -r <port> -l <port> -t 1000` on the cab computer bridges
+//! the machine bus to a gateway running elsewhere (README, "CAN over UDP with cannelloni":
+//! without `-t 1000` it batches for 100 ms).
 //!
 //! Receiving: each datagram is decoded into a fixed buffer of frames that [`TunnelPort::recv`]
 //! hands out one at a time, so `recv` stays cancel-safe. Only datagrams from the configured
@@ -246,8 +247,8 @@ impl TunnelPort {
     }
 }
 
-/// The first id that occurs more than once in `frames`, with its count. At most 294 frames
-/// (quadratic, no allocation): a few thousand comparisons per datagram.
+/// The first id that occurs more than once in `frames`, with its count. Quadratic without
+/// allocation: a datagram holds at most 294 frames, a batched one of this bus about 40.
 fn repeated_id(frames: &[CanFrame]) -> Option<(u32, usize)> {
     frames.iter().enumerate().find_map(|(i, f)| {
         let n = 1 + frames[i + 1..].iter().filter(|g| g.id() == f.id()).count();
