@@ -172,7 +172,7 @@ fn reversal_table(rows: &[(String, &Metrics)]) -> String {
 
 fn task_table(rows: &[(String, &Metrics)]) -> String {
     let mut s = String::from(
-        "| controller | completed | task time (s) | energy (kJ) | final errors (rad) | boom oscillation (deg) | gears l/m/h (%) |\n|---|---|---|---|---|---|---|\n",
+        "| controller | completed | task time (s) | energy (kJ) | final errors (rad) | boom oscillation (deg) | gears l/m/h (%) | faults |\n|---|---|---|---|---|---|---|---|\n",
     );
     for (name, m) in rows {
         let errs: Vec<String> = m
@@ -182,13 +182,18 @@ fn task_table(rows: &[(String, &Metrics)]) -> String {
             .collect();
         let _ = writeln!(
             s,
-            "| {name} | {} | {} | {:.1} | {} | {:.3} | {} |",
+            "| {name} | {} | {} | {:.1} | {} | {:.3} | {} | {} |",
             m.task_completed.unwrap_or(false),
             opt(m.task_time_s, 1),
             m.energy_kj,
             errs.join(" "),
             m.boom_oscillation_deg,
             fmt3(m.gear_share.map(|v| v * 100.0), 0),
+            if m.faults.is_empty() {
+                "none".to_string()
+            } else {
+                m.faults.join(", ")
+            },
         );
     }
     s
