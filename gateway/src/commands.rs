@@ -23,6 +23,7 @@ use gateway_core::config::{GatewayConfig, TransportKind};
 use gateway_core::control::ControlLaw;
 use gateway_core::core::{Counters, Gateway, GatewayOptions};
 use gateway_core::link::LinkEndpoint;
+use gateway_core::live::{LiveCounters, LiveOptions, LiveServer};
 use gateway_core::logging::{self, LogOptions, LogSummary, LogWriter};
 use gateway_core::outputs::Outputs;
 use gateway_core::persist::{self, StatePersister};
@@ -61,6 +62,8 @@ pub struct RunReport {
     pub link: Option<gateway_core::link::EndpointCounters>,
     /// The log, if one was written.
     pub log: Option<LogSummary>,
+    /// The live view's counters, if it was served.
+    pub live: Option<LiveCounters>,
     /// Why the loop ended.
     pub exit: rt::Exit,
     /// Faults restored from the state file at start.
@@ -144,6 +147,11 @@ pub fn counters_table(r: &RunReport) -> String {
         ),
     );
     row("log_dropped", st.log_dropped.to_string());
+    if let Some(l) = &r.live {
+        row("live_dropped", st.live_dropped.to_string());
+        row("live_published", l.published.to_string());
+        row("live_thinned", l.thinned.to_string());
+    }
     let names = |f: FaultSet| {
         let n = gateway_core::fault::fault_names(f.bits());
         if n.is_empty() {
@@ -289,6 +297,16 @@ pub fn run(
         None
     };
     let sink = writer.as_ref().map(LogWriter::sink);
+    // The live view binds before the loop starts, so a taken port fails the start.
+    let live = if cfg.live.enabled {
+        Some(LiveServer::start(LiveOptions::from_config(
+            cfg,
+            clock.unix_ns(0),
+        )?)?)
+    } else {
+        None
+    };
+    let live_sink = live.as_ref().map(LiveServer::sink);
     let stop = Arc::new(AtomicBool::new(false));
     let sim = if cfg.transport.kind == TransportKind::InProcess {
         Some(gateway_core::sim::sim_tables(cfg)?)
@@ -331,7 +349,7 @@ pub fn run(
                 if state.failed() {
                     tracing::error!(file = %state_path.display(), "the safety state file cannot be written: coming up faulted (state_file)");
                 }
-                let mut io = RtIo { transport, link, log: sink, state: Some(state) };
+                let mut io = RtIo { transport, link, log: sink, live: live_sink, state: Some(state) };
                 let mut out = Outputs::new(4096);
                 let mut stats = RtStats::default();
                 let signal = rt::shutdown_signal()?;
@@ -369,6 +387,7 @@ pub fn run(
         .join()
         .map_err(|_| GatewayError::Io(std::io::Error::other("the loop thread panicked")))?;
     stop.store(true, std::sync::atomic::Ordering::Relaxed);
+    let live = live.map(LiveServer::finish);
     let (gw, stats, transport, link, exit, state_write_error) = match joined {
         Ok(v) => v,
         Err(e) => {
@@ -391,6 +410,7 @@ pub fn run(
         transport,
         link,
         log,
+        live,
         exit,
         restored: restored.faults,
         state_error,
@@ -435,6 +455,17 @@ pub fn check_config(path: &Path) -> Result<String, GatewayError> {
                 cfg.logging.compression,
                 cfg.logging.chunk_period_ms,
                 cfg.logging.min_free_mb
+            )
+        } else {
+            "disabled".into()
+        }
+    ));
+    s.push_str(&format!(
+        "  live view       {}\n",
+        if cfg.live.enabled {
+            format!(
+                "ws://{} (Foxglove WebSocket; per client at most {} Hz per tick channel, {} CAN frames/s per bus direction)",
+                cfg.live.listen, cfg.live.max_rate_hz, cfg.live.max_can_frames_per_s
             )
         } else {
             "disabled".into()

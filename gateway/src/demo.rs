@@ -11,6 +11,9 @@
 //! Beside it the demo runs the same task with the PID baseline at each fixed gear (no log, no
 //! plot; the same plant, payload and settle), so the summary shows the NMPC's figures against
 //! the baseline it has to beat (issue 12).
+//!
+//! `--live` serves the run over the Foxglove WebSocket protocol (`[live]`, [`gateway_core::live`]);
+//! `--realtime` paces the simulation at 1x wall-clock speed so a person can watch it there.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -20,6 +23,7 @@ use gateway_core::GatewayError;
 use gateway_core::clock::SIM_EPOCH_UNIX_NS;
 use gateway_core::config::GatewayConfig;
 use gateway_core::core::GatewayOptions;
+use gateway_core::live::{LiveCounters, LiveOptions, LiveServer};
 use gateway_core::logging::{LogOptions, LogSummary, LogWriter};
 use gateway_core::record::{Record, TaskEvent};
 use gateway_core::sim::{Simulation, TaskReport};
@@ -43,6 +47,17 @@ pub struct DemoReport {
     pub png_labelled: bool,
     /// The same task with the PID baseline at low, medium and high gear.
     pub baselines: Vec<Baseline>,
+    /// The live view's address and counters, if it was served.
+    pub live: Option<(String, LiveCounters)>,
+}
+
+/// `gateway demo` options beyond the config.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct DemoOptions {
+    /// Serve the live view (`[live] listen`) while the demo runs.
+    pub live: bool,
+    /// Pace the simulation at 1x wall-clock speed.
+    pub realtime: bool,
 }
 
 /// One PID baseline run of the demo task.
@@ -93,11 +108,24 @@ fn baselines(
     Ok(out)
 }
 
-/// Runs the demo with `cfg`, writing the log and the plot into `out_dir`.
+/// Runs the demo with `cfg`, writing the log and the plot into `out_dir`, as fast as the CPU
+/// allows and without the live view.
 ///
 /// # Errors
 /// Config (no `[plant]`, no task file), controller, log file, plot.
 pub fn run(cfg: &GatewayConfig, out_dir: &Path) -> Result<DemoReport, GatewayError> {
+    run_with(cfg, out_dir, DemoOptions::default())
+}
+
+/// [`run`] with the live view and real-time pacing as `opts` says.
+///
+/// # Errors
+/// As [`run`]; the live view's address cannot be bound.
+pub fn run_with(
+    cfg: &GatewayConfig,
+    out_dir: &Path,
+    opts: DemoOptions,
+) -> Result<DemoReport, GatewayError> {
     let task_file = cfg.task.file.as_ref().ok_or_else(|| {
         GatewayError::Config(gateway_core::error::ConfigError::Field {
             path: "task.file".into(),
@@ -143,6 +171,24 @@ pub fn run(cfg: &GatewayConfig, out_dir: &Path) -> Result<DemoReport, GatewayErr
         metadata: meta,
     })?;
     let sink = writer.sink();
+    // Message times on the live view are wall-clock: Foxglove shows "now" while it runs.
+    let live = if opts.live {
+        let offset = gateway_core::clock::unix_now_ns().saturating_sub(sim.now_ns());
+        Some(LiveServer::start(LiveOptions::from_config(cfg, offset)?)?)
+    } else {
+        None
+    };
+    let live_sink = live.as_ref().map(LiveServer::sink);
+    if let Some(l) = &live {
+        tracing::info!(
+            url = %format!("ws://{}", l.local_addr()),
+            realtime = opts.realtime,
+            "demo served live: in Foxglove, Open connection → Foxglove WebSocket, then import configs/foxglove-layout.json"
+        );
+    }
+    let pace = opts
+        .realtime
+        .then(|| (std::time::Instant::now(), sim.now_ns()));
 
     let mut plot = PlotData {
         title: format!("gateway demo: {} ({controller})", task.name),
@@ -153,8 +199,21 @@ pub fn run(cfg: &GatewayConfig, out_dir: &Path) -> Result<DemoReport, GatewayErr
         let mut on_record = |r: &Record| {
             // The lockstep shell is faster than real time: wait for the writer rather than drop.
             sink.log_blocking(r);
+            if let Some(l) = &live_sink {
+                // The view is best effort: a full queue drops (counted), the run goes on.
+                l.offer(r);
+            }
             match r {
                 Record::State(s) => {
+                    if let Some((wall0, sim0)) = pace {
+                        // One state record per tick: hold the simulation back to wall time.
+                        let due =
+                            wall0 + std::time::Duration::from_nanos(s.t_ns.saturating_sub(sim0));
+                        let now = std::time::Instant::now();
+                        if due > now {
+                            std::thread::sleep(due - now);
+                        }
+                    }
                     let t = s.t_ns as f64 * 1e-9;
                     // Before the estimator has its window the angles are not valid: not plotted.
                     for j in (0..3).filter(|&j| s.valid[j]) {
@@ -190,6 +249,7 @@ pub fn run(cfg: &GatewayConfig, out_dir: &Path) -> Result<DemoReport, GatewayErr
     fin.1
         .insert("engine_energy_j".into(), report.engine_energy_j.to_string());
     let log = writer.finish(vec![fin])?;
+    let live = live.map(|l| (format!("ws://{}", l.local_addr()), l.finish()));
     let png_labelled = crate::plot::joints_png(&png, &plot)?;
     Ok(DemoReport {
         task: report,
@@ -200,6 +260,7 @@ pub fn run(cfg: &GatewayConfig, out_dir: &Path) -> Result<DemoReport, GatewayErr
         png,
         png_labelled,
         baselines,
+        live,
     })
 }
 
@@ -273,6 +334,12 @@ pub fn table(r: &DemoReport) -> String {
         r.png.display(),
         if r.png_labelled { "" } else { " (no font found: unlabelled)" }
     ));
+    if let Some((url, c)) = &r.live {
+        s.push_str(&format!(
+            "  live view            {url} ({} messages published, {} thinned by the rate limit, {} dropped on a full queue)\n",
+            c.published, c.thinned, c.dropped_queue_full
+        ));
+    }
     s
 }
 

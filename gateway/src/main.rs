@@ -79,6 +79,13 @@ enum Cmd {
         /// Where the log and the plot go (default: `[logging] dir`).
         #[arg(long)]
         out: Option<PathBuf>,
+        /// Serve the run live over the Foxglove WebSocket protocol (`[live] listen`, default
+        /// ws://127.0.0.1:8765).
+        #[arg(long)]
+        live: bool,
+        /// Run the simulation at 1x wall-clock speed (to watch it live).
+        #[arg(long)]
+        realtime: bool,
     },
     /// Re-run the controller on a recorded log in simulated time; report how its commands
     /// differ from the recorded ones.
@@ -235,13 +242,20 @@ fn run(cli: Cli) -> Result<()> {
                 anyhow::bail!("{why}");
             }
         }
-        Cmd::Demo { json, config, out } => {
+        Cmd::Demo {
+            json,
+            config,
+            out,
+            live,
+            realtime,
+        } => {
             let cfg = match &config {
                 Some(p) => load(p)?,
                 None => GatewayConfig::embedded_demo(&gateway_core::config::configs_dir())?,
             };
             let out = out.unwrap_or_else(|| cfg.resolve_path(&cfg.logging.dir));
-            let r = gateway::demo::run(&cfg, &out)?;
+            let r =
+                gateway::demo::run_with(&cfg, &out, gateway::demo::DemoOptions { live, realtime })?;
             print!("{}", gateway::demo::table(&r));
             if json {
                 println!("{}", gateway::demo::json(&r));

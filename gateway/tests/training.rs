@@ -49,6 +49,7 @@ fn logs() -> &'static Path {
             chunk_s: 30.0,
             seed: Some(7),
             prefix: "smoke".into(),
+            ..CollectOptions::default()
         };
         let mut last = 0.0;
         // Both phases (open-loop sines, PID-tracked references) within the minute.

@@ -139,6 +139,7 @@ fn main() {
                     transport: Transport::from_port(CanPort::Channel(port), "sim0"),
                     link: None,
                     log: None,
+                    live: None,
                     state: None,
                 };
                 let mut out = Outputs::new(4096);

@@ -37,6 +37,8 @@
 //! - [`error`]: [`GatewayError`], [`error::ConfigError`], [`error::ControlError`] and the
 //!   I/O-context helper.
 //! - [`persist`]: the latched faults kept across a restart (`safety.state_file`).
+//! - [`live`]: the live view, a Foxglove WebSocket server of the log's channels and a 3D scene
+//!   of the arm, fed from the tick by a bounded queue.
 #![deny(missing_docs)]
 
 pub mod clock;
@@ -48,6 +50,7 @@ pub mod error;
 pub mod estimator;
 pub mod fault;
 pub mod link;
+pub mod live;
 pub mod logging;
 pub mod outputs;
 pub mod persist;

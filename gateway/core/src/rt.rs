@@ -5,8 +5,8 @@
 //!
 //! Everything the loop touches is preallocated: the core's [`Outputs`], the transports'
 //! buffers, the log queue, the latency histograms. A tick never waits on a socket or the disk:
-//! sends are `try_send`, log records a `try_send` into a bounded queue; a full queue is a
-//! counted drop.
+//! sends are `try_send`, log records a `try_send` into a bounded queue (and the same for the
+//! live view's queue, [`crate::live`]); a full queue is a counted drop.
 //!
 //! The 50 Hz interval is a [`Ticker`]: a Linux `timerfd` on `CLOCK_MONOTONIC` with an absolute
 //! periodic deadline, registered with tokio's reactor. Not `tokio::time::interval`: tokio's
@@ -32,6 +32,7 @@ use tokio::time::Instant;
 use crate::core::Gateway;
 use crate::error::GatewayError;
 use crate::link::LinkEndpoint;
+use crate::live::LiveSink;
 use crate::logging::LogSink;
 use crate::outputs::Outputs;
 use crate::persist::StatePersister;
@@ -276,6 +277,8 @@ pub struct RtStats {
     pub tx_dropped: u64,
     /// Log records the queue would not take.
     pub log_dropped: u64,
+    /// Records the live view's queue would not take.
+    pub live_dropped: u64,
     /// Telemetry datagrams the link socket would not take.
     pub telemetry_dropped: u64,
     /// Receive errors of the CAN transport.
@@ -311,6 +314,8 @@ pub struct RtIo {
     pub link: Option<LinkEndpoint>,
     /// The MCAP log queue, if logging.
     pub log: Option<LogSink>,
+    /// The live view's queue, if serving one ([`crate::live`]).
+    pub live: Option<LiveSink>,
     /// The safety state file's writer ([`crate::persist`]), if persisting: every change of
     /// the core's latched faults is handed to it; a failed write trips `state_file`.
     pub state: Option<StatePersister>,
@@ -385,6 +390,13 @@ fn drain(out: &mut Outputs, io: &mut RtIo, stats: &mut RtStats) {
         for r in &out.records {
             if !log.log(r) {
                 stats.log_dropped += 1;
+            }
+        }
+    }
+    if let Some(live) = &io.live {
+        for r in &out.records {
+            if !live.offer(r) {
+                stats.live_dropped += 1;
             }
         }
     }

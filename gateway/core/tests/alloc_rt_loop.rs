@@ -63,6 +63,7 @@ fn two_seconds_of_the_running_loop_allocate_nothing() {
             transport: Transport::from_port(CanPort::Channel(port), "sim0"),
             link: None,
             log: Some(writer.sink()),
+            live: None,
             // The safety state file's writer: the loop checks it every iteration.
             state: Some(
                 gateway_core::persist::StatePersister::start(&state_path, FaultSet::EMPTY).unwrap(),

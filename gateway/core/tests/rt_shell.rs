@@ -105,6 +105,7 @@ fn shell_ticks_at_50_hz_serves_the_link_and_leaves_the_safe_state() {
             transport: Transport::from_port(CanPort::Channel(port), "sim0"),
             link: Some(LinkEndpoint::from_std(gw_sock, Some(station_addr)).unwrap()),
             log: None,
+            live: None,
             state: None,
         };
         let mut out = Outputs::new(4096);
@@ -348,6 +349,7 @@ fn a_log_that_fails_during_the_run_latches_log_failure() {
             transport: Transport::from_port(CanPort::Channel(port), "sim0"),
             link: None,
             log: Some(writer.sink()),
+            live: None,
             state: None,
         };
         let mut out = Outputs::new(4096);

@@ -40,6 +40,10 @@ pub struct CollectArgs {
     /// No progress bar.
     #[arg(long)]
     pub quiet: bool,
+    /// Serve the run live over the Foxglove WebSocket protocol (`[live] listen`, default
+    /// ws://127.0.0.1:8765).
+    #[arg(long)]
+    pub live: bool,
 }
 
 /// Runs `gateway collect`.
@@ -53,6 +57,7 @@ pub fn run_collect(a: &CollectArgs) -> Result<String, GatewayError> {
         out_dir: a.out.clone(),
         chunk_s: a.chunk,
         seed: a.seed,
+        live: a.live,
         ..CollectOptions::default()
     };
     let bar = CollectBar::new(a.duration, a.quiet);

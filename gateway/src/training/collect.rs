@@ -12,6 +12,8 @@
 //! Should a hard limit of the supervisor latch anyway (the collect volume is inside the hard
 //! limits, so it should not), the run does what an operator would: a reset, reset-to-start,
 //! and collect again; every such event is counted and in the log's `/safety` channel.
+//!
+//! With `--live` the run is also served over the Foxglove WebSocket protocol (`[live]`).
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -23,6 +25,7 @@ use gateway_core::clock::SIM_EPOCH_UNIX_NS;
 use gateway_core::config::GatewayConfig;
 use gateway_core::control::ControlLaw;
 use gateway_core::core::GatewayOptions;
+use gateway_core::live::{LiveCounters, LiveOptions, LiveServer, LiveSink};
 use gateway_core::logging::{LogOptions, LogSummary, LogWriter};
 use gateway_core::record::{CommandSource, Mode, Record, SafetyEvent};
 use gateway_core::sim::Simulation;
@@ -40,6 +43,8 @@ pub struct CollectOptions {
     pub seed: Option<u64>,
     /// File name prefix.
     pub prefix: String,
+    /// Serve the live view (`[live]`) while collecting.
+    pub live: bool,
 }
 
 impl Default for CollectOptions {
@@ -50,6 +55,7 @@ impl Default for CollectOptions {
             chunk_s: 600.0,
             seed: None,
             prefix: "collect".into(),
+            live: false,
         }
     }
 }
@@ -75,6 +81,8 @@ pub struct CollectReport {
     pub faults: u64,
     /// Names of those faults.
     pub fault_names: Vec<String>,
+    /// The live view's counters, if it was served.
+    pub live: Option<LiveCounters>,
 }
 
 /// Parses a duration: `90`, `90s`, `15m`, `2h`, `1.5h` (seconds by default).
@@ -173,7 +181,16 @@ pub fn collect(
     let mut index = 0usize;
     let mut w = writer(&cfg, opts, index, seed)?;
     let mut sink = w.sink();
-    let mut tally = Tally::default();
+    let live = if opts.live {
+        let offset = gateway_core::clock::unix_now_ns().saturating_sub(sim.now_ns());
+        Some(LiveServer::start(LiveOptions::from_config(&cfg, offset)?)?)
+    } else {
+        None
+    };
+    let mut tally = Tally {
+        live: live.as_ref().map(LiveServer::sink),
+        ..Tally::default()
+    };
     sim.run_for(settle_s, &mut |r| tally.note(&sink, r));
     let t0 = sim.now_ns();
     sim.gateway_mut().request_mode(t0, ModeRequest::Collect);
@@ -233,6 +250,7 @@ pub fn collect(
     report.sources = tally.sources;
     report.faults = tally.faults.len() as u64;
     report.fault_names = tally.faults;
+    report.live = live.map(LiveServer::finish);
     Ok(report)
 }
 
@@ -243,6 +261,8 @@ struct Tally {
     faults: Vec<String>,
     /// Ticks by command source: open-loop sines, PID-tracked sines, reset-to-start / halt.
     sources: [u64; 3],
+    /// The live view, if served: best effort (a full queue drops, counted).
+    live: Option<LiveSink>,
 }
 
 impl Tally {
@@ -264,6 +284,9 @@ impl Tally {
         }
         // The lockstep shell is faster than real time: wait for the writer rather than drop.
         sink.log_blocking(r);
+        if let Some(l) = &self.live {
+            l.offer(r);
+        }
     }
 }
 

@@ -1,5 +1,5 @@
 //! The deployment tables: `[controller]`, `[task]`, `[collect]`, `[link]`, `[transport]`,
-//! `[logging]`, `[sim]`.
+//! `[logging]`, `[live]`, `[sim]`.
 
 use serde::Deserialize;
 
@@ -396,5 +396,103 @@ impl SimConfig {
     pub(crate) fn validate(&self) -> Result<(), ConfigError> {
         in_range("sim.max_duration_s", self.max_duration_s, 0.1, 1e7)?;
         in_range("sim.settle_s", self.settle_s, 0.0, 60.0)
+    }
+}
+
+/// `[live]`: the live view, a Foxglove WebSocket server ([`crate::live`]) with the log's
+/// channels and a 3D scene of the arm. The tick only hands records to a bounded queue; a slow
+/// or stalled client never delays it.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LiveConfig {
+    /// Serve the live view.
+    #[serde(default)]
+    pub enabled: bool,
+    /// TCP address of the WebSocket server (`host:port`; port 0: any free port).
+    #[serde(default = "LiveConfig::default_listen")]
+    pub listen: String,
+    /// Each client receives each per-tick channel (`/state`, `/reference`, `/command`,
+    /// `/nmpc`) and the arm's transforms at most this often (Hz); events (`/safety`, `/task`,
+    /// `/udp/link`, bus events) are never thinned.
+    #[serde(default = "LiveConfig::default_max_rate_hz")]
+    pub max_rate_hz: f64,
+    /// Each client receives at most this many frames per second on each `/can/<bus>/rx` and
+    /// `/can/<bus>/tx` (the rest are dropped and counted).
+    #[serde(default = "LiveConfig::default_max_can_frames_per_s")]
+    pub max_can_frames_per_s: u32,
+    /// Records queued between the tick and the live view's thread; beyond it records are
+    /// dropped and counted, never blocking the tick.
+    #[serde(default = "LiveConfig::default_queue_records")]
+    pub queue_records: u32,
+    /// Messages queued per client; a client that does not read loses the oldest ones.
+    #[serde(default = "LiveConfig::default_client_backlog_messages")]
+    pub client_backlog_messages: u32,
+}
+
+impl Default for LiveConfig {
+    fn default() -> Self {
+        Self {
+            enabled: false,
+            listen: Self::default_listen(),
+            max_rate_hz: Self::default_max_rate_hz(),
+            max_can_frames_per_s: Self::default_max_can_frames_per_s(),
+            queue_records: Self::default_queue_records(),
+            client_backlog_messages: Self::default_client_backlog_messages(),
+        }
+    }
+}
+
+impl LiveConfig {
+    fn default_listen() -> String {
+        "127.0.0.1:8765".into()
+    }
+    const fn default_max_rate_hz() -> f64 {
+        50.0
+    }
+    const fn default_max_can_frames_per_s() -> u32 {
+        500
+    }
+    const fn default_queue_records() -> u32 {
+        4096
+    }
+    const fn default_client_backlog_messages() -> u32 {
+        1024
+    }
+
+    /// `listen` as an address (valid after [`super::GatewayConfig::validate`]).
+    ///
+    /// # Errors
+    /// [`ConfigError::Field`] naming `live.listen`.
+    pub fn listen_addr(&self) -> Result<std::net::SocketAddr, ConfigError> {
+        self.listen.parse().map_err(|_| {
+            ConfigError::field(
+                "live.listen",
+                format!("{:?}", self.listen),
+                "must be host:port with a numeric host, e.g. 127.0.0.1:8765",
+            )
+        })
+    }
+
+    pub(crate) fn validate(&self) -> Result<(), ConfigError> {
+        self.listen_addr()?;
+        in_range("live.max_rate_hz", self.max_rate_hz, 0.1, 1000.0)?;
+        in_range_u(
+            "live.max_can_frames_per_s",
+            u64::from(self.max_can_frames_per_s),
+            0,
+            100_000,
+        )?;
+        in_range_u(
+            "live.queue_records",
+            u64::from(self.queue_records),
+            64,
+            1_000_000,
+        )?;
+        in_range_u(
+            "live.client_backlog_messages",
+            u64::from(self.client_backlog_messages),
+            16,
+            1_000_000,
+        )
     }
 }

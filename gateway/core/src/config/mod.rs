@@ -5,7 +5,7 @@
 //! `[machine]` (period, start pose, joint limits, speeds, gears), `[workspace]` (Cartesian
 //! volume, ground plane, cab keep-out), `[sensors]` (mount offsets, timeouts, the derivative
 //! filter), `[safety]` (every supervisor threshold), `[controller]`, `[task]`, `[collect]`,
-//! `[link]`, `[transport]`, `[logging]`, `[sim]`.
+//! `[link]`, `[transport]`, `[logging]`, `[live]`, `[sim]`.
 //!
 //! Every table is `deny_unknown_fields`; [`GatewayConfig::validate`] runs right after parsing
 //! and its errors name the field path and the value. Ranges are written as positive
@@ -26,7 +26,7 @@ use std::path::{Path, PathBuf};
 use serde::Deserialize;
 
 pub use deploy::{
-    ClosedLoopCollectConfig, CollectConfig, CollectSchedule, Compression, LinkConfig,
+    ClosedLoopCollectConfig, CollectConfig, CollectSchedule, Compression, LinkConfig, LiveConfig,
     LoggingConfig, SimConfig, TaskConfig, TransportConfig, TransportKind,
 };
 pub use machine::{BoxConfig, Gear, MachineConfig, SensorsConfig, WorkspaceConfig};
@@ -77,6 +77,9 @@ pub struct GatewayConfig {
     pub transport: TransportConfig,
     /// `[logging]`.
     pub logging: LoggingConfig,
+    /// `[live]`: the Foxglove live view (absent: off).
+    #[serde(default)]
+    pub live: LiveConfig,
     /// `[sim]`: the lockstep simulation shell.
     #[serde(default)]
     pub sim: Option<SimConfig>,
@@ -321,6 +324,7 @@ impl GatewayConfig {
         self.link.validate(&self.safety)?;
         self.transport.validate()?;
         self.logging.validate()?;
+        self.live.validate()?;
         if let Some(s) = &self.sim {
             s.validate()?;
         }

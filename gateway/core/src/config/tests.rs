@@ -71,6 +71,7 @@ fn unknown_keys_fail_at_every_level_with_the_key_named() {
         ("[safety.reset]", "speed"),
         ("[workspace.cab_keep_out]", "w_m"),
         ("[collect.closed_loop]", "x"),
+        ("[live]", "port"),
     ] {
         let t = machine_text().replacen(table, &format!("{table}\n{key} = 1"), 1);
         let e = parse(&t).unwrap_err().to_string();
@@ -154,6 +155,21 @@ fn errors_name_the_field_path_and_the_value() {
             "min_free_mb = 512",
             "min_free_mb = 2000000",
             "logging.min_free_mb = 2000000",
+        ),
+        (
+            "listen = \"127.0.0.1:8765\"",
+            "listen = \"localhost:8765\"",
+            "live.listen = \"localhost:8765\"",
+        ),
+        (
+            "max_rate_hz = 50.0",
+            "max_rate_hz = 0.0",
+            "live.max_rate_hz = 0",
+        ),
+        (
+            "client_backlog_messages = 1024",
+            "client_backlog_messages = 2",
+            "live.client_backlog_messages = 2",
         ),
     ];
     for (from, to, want) in cases {
@@ -304,4 +320,25 @@ fn shipped_plant_starts_at_the_start_pose_inside_the_workspace() {
             "{f}: plant starts outside the joint limits"
         );
     }
+}
+
+#[test]
+fn the_live_view_is_on_for_the_bench_and_the_demo_and_off_on_the_machine() {
+    let on = |f: &str| GatewayConfig::load(&configs().join(f)).unwrap().live;
+    assert!(!on("excavator-22t.toml").enabled);
+    for f in ["demo.toml", "bench-vcan.toml"] {
+        let l = on(f);
+        assert!(l.enabled, "{f}");
+        assert_eq!(
+            l.listen_addr().unwrap().to_string(),
+            "127.0.0.1:8765",
+            "{f}"
+        );
+    }
+    // Absent table: off, with the defaults.
+    let t = machine_text();
+    let without = &t[..t.find("[live]").unwrap()];
+    let c = parse(without).unwrap();
+    assert!(!c.live.enabled);
+    assert!((c.live.max_rate_hz - 50.0).abs() < 1e-12);
 }

@@ -10,6 +10,7 @@
 //! # Layout
 //! - [`json`]: record → JSON.
 //! - [`schema`]: the JSON Schemas, and a checker the tests use.
+//! - [`topic`]: the channel table (record → topic, schema, JSON) shared with the live view.
 //! - [`writer`]: [`LogWriter`] (the thread) and [`LogSink`] (the non-blocking producer).
 //! - [`reader`]: [`reader::LogReader`], messages and ticks back out.
 //! - [`metadata`]: the `run`, `model` and `summary` metadata records.
@@ -18,6 +19,7 @@ pub mod json;
 pub mod metadata;
 pub mod reader;
 pub mod schema;
+pub mod topic;
 pub mod writer;
 
 use std::collections::BTreeMap;

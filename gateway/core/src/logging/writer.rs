@@ -32,7 +32,8 @@ use std::time::{Duration, Instant};
 
 use mcap::records::{MessageHeader, Metadata};
 
-use super::{json, schema};
+use super::schema;
+use super::topic::{self, Topic};
 use crate::config::Compression;
 use crate::error::GatewayError;
 use crate::record::Record;
@@ -314,74 +315,29 @@ fn mcap_err(path: &Path, e: mcap::McapError) -> GatewayError {
     GatewayError::Io(io::Error::other(format!("MCAP {}: {e}", path.display())))
 }
 
-/// Channel ids of one file.
+/// Channel ids of one file, by [`Topic`].
 struct Channels {
-    rx: Vec<u16>,
-    tx: Vec<u16>,
-    events: Vec<u16>,
-    state: u16,
-    reference: u16,
-    command: u16,
-    nmpc: u16,
-    safety: u16,
-    link: u16,
-    task: u16,
+    ids: BTreeMap<Topic, u16>,
     /// Topic by channel id, for the summary.
     topics: BTreeMap<u16, String>,
 }
 
 fn register(w: &mut mcap::Writer<Target>, buses: &[String]) -> mcap::McapResult<Channels> {
     let mut sid = BTreeMap::new();
-    for name in [
-        schema::names::CAN_FRAME,
-        schema::names::BUS_EVENT,
-        schema::names::STATE,
-        schema::names::REFERENCE,
-        schema::names::COMMAND,
-        schema::names::NMPC,
-        schema::names::SAFETY,
-        schema::names::LINK,
-        schema::names::TASK,
-    ] {
-        let s = schema::schema(name).map_or_else(String::new, |v| v.to_string());
-        sid.insert(name, w.add_schema(name, "jsonschema", s.as_bytes())?);
-    }
+    let mut ids = BTreeMap::new();
     let mut topics = BTreeMap::new();
-    let mut chan = |w: &mut mcap::Writer<Target>, schema: &str, topic: String| {
-        let id = w.add_channel(sid[schema], &topic, "json", &BTreeMap::new())?;
+    for t in Topic::all(buses.len()) {
+        let name = t.schema_name();
+        if !sid.contains_key(name) {
+            let s = schema::schema(name).map_or_else(String::new, |v| v.to_string());
+            sid.insert(name, w.add_schema(name, "jsonschema", s.as_bytes())?);
+        }
+        let Some(topic) = t.name(buses) else { continue };
+        let id = w.add_channel(sid[name], &topic, "json", &BTreeMap::new())?;
+        ids.insert(t, id);
         topics.insert(id, topic);
-        Ok::<u16, mcap::McapError>(id)
-    };
-    let (mut rx, mut tx, mut events) = (Vec::new(), Vec::new(), Vec::new());
-    for b in buses {
-        rx.push(chan(w, schema::names::CAN_FRAME, format!("/can/{b}/rx"))?);
-        tx.push(chan(w, schema::names::CAN_FRAME, format!("/can/{b}/tx"))?);
-        events.push(chan(
-            w,
-            schema::names::BUS_EVENT,
-            format!("/can/{b}/events"),
-        )?);
     }
-    let state = chan(w, schema::names::STATE, "/state".into())?;
-    let reference = chan(w, schema::names::REFERENCE, "/reference".into())?;
-    let command = chan(w, schema::names::COMMAND, "/command".into())?;
-    let nmpc = chan(w, schema::names::NMPC, "/nmpc".into())?;
-    let safety = chan(w, schema::names::SAFETY, "/safety".into())?;
-    let link = chan(w, schema::names::LINK, "/udp/link".into())?;
-    let task = chan(w, schema::names::TASK, "/task".into())?;
-    Ok(Channels {
-        rx,
-        tx,
-        events,
-        state,
-        reference,
-        command,
-        nmpc,
-        safety,
-        link,
-        task,
-        topics,
-    })
+    Ok(Channels { ids, topics })
 }
 
 /// The writer thread's state.
@@ -405,58 +361,18 @@ struct Worker {
 
 impl Worker {
     fn encode(&mut self, r: &Record) -> Option<(u16, u64, u64)> {
-        self.buf.clear();
-        let bus = |b: u8, v: &[u16]| v.get(usize::from(b)).copied();
-        let name = |b: u8| {
-            self.buses
-                .get(usize::from(b))
-                .map_or("unknown", String::as_str)
-        };
         let t = r.t_ns();
-        let mut publish = t;
-        let ch = match r {
-            Record::CanRx(c) => {
-                publish = c.kernel_ts_ns.unwrap_or(t);
-                json::can(&mut self.buf, c, name(c.bus));
-                bus(c.bus, &self.ch.rx)?
-            }
-            Record::CanTx(c) => {
-                json::can(&mut self.buf, c, name(c.bus));
-                bus(c.bus, &self.ch.tx)?
-            }
-            Record::Bus(b) => {
-                json::bus(&mut self.buf, b, name(b.bus));
-                bus(b.bus, &self.ch.events)?
-            }
-            Record::State(s) => {
-                json::state(&mut self.buf, s);
-                self.ch.state
-            }
-            Record::Reference(s) => {
-                json::reference(&mut self.buf, s);
-                self.ch.reference
-            }
-            Record::Command(s) => {
-                json::command(&mut self.buf, s);
-                self.ch.command
-            }
-            Record::Nmpc(s) => {
-                json::nmpc(&mut self.buf, s);
-                self.ch.nmpc
-            }
-            Record::Safety(s) => {
-                json::safety(&mut self.buf, s);
-                self.ch.safety
-            }
-            Record::Link(s) => {
-                json::link(&mut self.buf, s);
-                self.ch.link
-            }
-            Record::Task(s) => {
-                json::task(&mut self.buf, s);
-                self.ch.task
-            }
+        let (publish, bus) = match r {
+            Record::CanRx(c) => (c.kernel_ts_ns.unwrap_or(t), Some(c.bus)),
+            Record::CanTx(c) => (t, Some(c.bus)),
+            Record::Bus(b) => (t, Some(b.bus)),
+            _ => (t, None),
         };
+        let name = bus
+            .and_then(|b| self.buses.get(usize::from(b)))
+            .map_or("unknown", String::as_str);
+        let topic = topic::encode(&mut self.buf, r, name);
+        let ch = *self.ch.ids.get(&topic)?;
         Some((
             ch,
             self.offset_ns.saturating_add(t),
