@@ -5,7 +5,13 @@
 //!
 //! ```text
 //! cargo bench -p gateway-core --bench latency -- [--seconds 20] [--rt-priority 80] [--law config|pid|nmpc-random]
+//!     [--live off|no-client|client|stalled]
 //! ```
+//!
+//! `--live`: the live view ([`gateway_core::live`], the demo config's `[live]` rates) on a free
+//! port: `no-client` serves nobody, `client` has one protocol client subscribed to every
+//! channel and reading all of it, `stalled` one subscribed to every channel with a 4 KiB
+//! receive buffer that never reads. Every line then carries `live` and the view's counters.
 //!
 //! `--law nmpc-random`: the NMPC at the configured dimensions (h, N, j, 30 GD iterations, 10
 //! online loops) with seeded random weights, for its compute time inside the loop before a
@@ -60,8 +66,90 @@ fn line(metric: &str, h: &Histogram, budget_us: Option<f64>, extra: &str) {
     );
 }
 
+/// The bench's Foxglove WebSocket client (the protocol test's, in short): subscribes to every
+/// channel, then reads everything (`read`) or nothing ever again. Returns the messages read.
+fn live_client(addr: std::net::SocketAddr, read: bool, stop: Arc<AtomicBool>) -> u64 {
+    use futures_util::{SinkExt, StreamExt};
+    use tokio_tungstenite::tungstenite::Message;
+    use tokio_tungstenite::tungstenite::client::IntoClientRequest;
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .unwrap();
+    rt.block_on(async move {
+        let sock = tokio::net::TcpSocket::new_v4().unwrap();
+        if !read {
+            sock.set_recv_buffer_size(4096).unwrap();
+        }
+        let tcp = sock.connect(addr).await.unwrap();
+        let mut req = format!("ws://{addr}").into_client_request().unwrap();
+        req.headers_mut()
+            .insert("Sec-WebSocket-Protocol", "foxglove.sdk.v1".parse().unwrap());
+        let (mut ws, _) = tokio_tungstenite::client_async(req, tcp).await.unwrap();
+        let mut subs = Vec::new();
+        while subs.is_empty() {
+            let Some(Ok(Message::Text(t))) = ws.next().await else {
+                continue;
+            };
+            let v: serde_json::Value = serde_json::from_str(&t).unwrap();
+            if v["op"] == "advertise" {
+                for (i, c) in v["channels"].as_array().unwrap().iter().enumerate() {
+                    subs.push(serde_json::json!({"id": i + 1, "channelId": c["id"]}));
+                }
+            }
+        }
+        ws.send(Message::text(
+            serde_json::json!({"op": "subscribe", "subscriptions": subs}).to_string(),
+        ))
+        .await
+        .unwrap();
+        let mut n = 0u64;
+        while !stop.load(Ordering::Relaxed) {
+            if read {
+                match tokio::time::timeout(Duration::from_millis(100), ws.next()).await {
+                    Ok(Some(Ok(Message::Binary(_)))) => n += 1,
+                    Ok(None | Some(Err(_))) => break,
+                    _ => {}
+                }
+            } else {
+                tokio::time::sleep(Duration::from_millis(100)).await;
+            }
+        }
+        n
+    })
+}
+
 fn main() {
     let seconds: f64 = arg("--seconds").unwrap_or(20.0);
+    let live_mode: String = arg("--live").unwrap_or_else(|| "off".into());
+    let live = match live_mode.as_str() {
+        "off" => None,
+        "no-client" | "client" | "stalled" => {
+            let mut o = gateway_core::live::LiveOptions::from_config(
+                &GatewayConfig::embedded_demo(
+                    &std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs"),
+                )
+                .expect("embedded demo config"),
+                0,
+            )
+            .expect("[live]");
+            o.listen = "127.0.0.1:0".parse().unwrap();
+            Some(gateway_core::live::LiveServer::start(o).expect("live view"))
+        }
+        other => panic!("--live {other}: one of off, no-client, client, stalled"),
+    };
+    let client_stop = Arc::new(AtomicBool::new(false));
+    let client = live.as_ref().and_then(|l| {
+        let read = match live_mode.as_str() {
+            "client" => true,
+            "stalled" => false,
+            _ => return None,
+        };
+        let addr = l.local_addr();
+        let stop = client_stop.clone();
+        Some(std::thread::spawn(move || live_client(addr, read, stop)))
+    });
+    let live_sink = live.as_ref().map(gateway_core::live::LiveServer::sink);
     let rt_priority: Option<i32> = arg("--rt-priority");
     let configs = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs");
     let mut cfg = GatewayConfig::embedded_demo(&configs).expect("embedded demo config");
@@ -139,7 +227,7 @@ fn main() {
                     transport: Transport::from_port(CanPort::Channel(port), "sim0"),
                     link: None,
                     log: None,
-                    live: None,
+                    live: live_sink,
                     state: None,
                 };
                 let mut out = Outputs::new(4096);
@@ -165,9 +253,25 @@ fn main() {
     let (stats, sched, counters, mode, faults) = loop_thread.join().unwrap();
     stop.store(true, Ordering::Relaxed);
     let m = machine.join().unwrap();
+    let live_clients = live
+        .as_ref()
+        .map_or(0, gateway_core::live::LiveServer::clients);
+    client_stop.store(true, Ordering::Relaxed);
+    let client_read = client.map(|c| c.join().unwrap());
+    let live_counters = live.map(gateway_core::live::LiveServer::finish);
 
+    let live_json = live_counters.map_or(String::new(), |c| {
+        format!(
+            ",\"live_clients\":{live_clients},\"live_client_read\":{},\"live_published\":{},\"live_thinned\":{},\"live_dropped_queue_full\":{},\"live_tick_dropped\":{}",
+            client_read.map_or("null".into(), |n| n.to_string()),
+            c.published,
+            c.thinned,
+            c.dropped_queue_full,
+            stats.live_dropped
+        )
+    });
     let common = format!(
-        ",\"law\":\"{law_name}\",\"law_fallback\":{},\"sched\":\"{sched}\",\"seconds\":{seconds},\"cpus\":{}",
+        ",\"law\":\"{law_name}\",\"law_fallback\":{},\"sched\":\"{sched}\",\"seconds\":{seconds},\"cpus\":{},\"live\":\"{live_mode}\"{live_json}",
         fallback.map_or("null".into(), |f| format!("{f:?}")),
         std::thread::available_parallelism().map_or(0, |n| n.get())
     );

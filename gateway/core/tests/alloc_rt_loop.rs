@@ -1,8 +1,9 @@
 //! The real-time loop as a whole allocates nothing once running: two seconds of real time of
 //! `rt::run` (timerfd ticks, frames in from the simulated machine on the channel bus, the
 //! core's tick with the PID baseline tracking a goal, frames out, records into the MCAP
-//! queue), counted on the loop's thread only (the machine thread and the MCAP writer thread
-//! allocate freely; they are not the hot path).
+//! queue and the live view's queue), counted on the loop's thread only (the machine thread,
+//! the MCAP writer thread and the live view's threads allocate freely; they are not the hot
+//! path).
 
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -54,6 +55,9 @@ fn two_seconds_of_the_running_loop_allocate_nothing() {
         metadata: vec![],
     })
     .unwrap();
+    let mut live_opts = gateway_core::live::LiveOptions::from_config(&cfg, 0).unwrap();
+    live_opts.listen = "127.0.0.1:0".parse().unwrap();
+    let live = gateway_core::live::LiveServer::start(live_opts).unwrap();
     let rt = tokio::runtime::Builder::new_current_thread()
         .enable_all()
         .build()
@@ -63,7 +67,7 @@ fn two_seconds_of_the_running_loop_allocate_nothing() {
             transport: Transport::from_port(CanPort::Channel(port), "sim0"),
             link: None,
             log: Some(writer.sink()),
-            live: None,
+            live: Some(live.sink()),
             // The safety state file's writer: the loop checks it every iteration.
             state: Some(
                 gateway_core::persist::StatePersister::start(&state_path, FaultSet::EMPTY).unwrap(),
@@ -142,6 +146,8 @@ fn two_seconds_of_the_running_loop_allocate_nothing() {
     stop.store(true, Ordering::Relaxed);
     let _ = machine.join();
     let log = writer.finish(vec![]).unwrap();
+    let live = live.finish();
+    assert!(live.received > 1000, "{live:?}");
     let _ = std::fs::remove_file(&path);
     assert!(stats.ticks >= 95, "{} ticks", stats.ticks);
     assert_eq!(

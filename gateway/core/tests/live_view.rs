@@ -437,3 +437,56 @@ fn a_protocol_client_gets_every_channel_decoded_at_the_limited_rates() {
     );
     assert!(n("/task") <= n("/state"));
 }
+
+/// The layout the README tells people to import plots fields that exist: every Plot path and
+/// raw-message topic names a served channel and a property of its schema, and the 3D panel
+/// follows the scene's root frame.
+#[test]
+fn the_foxglove_layout_names_served_channels_and_fields() {
+    let text = std::fs::read_to_string(common::configs().join("foxglove-layout.json")).unwrap();
+    let layout: Value = serde_json::from_str(&text).unwrap();
+    let panels = layout["configById"].as_object().unwrap();
+    let schema_of = |topic: &str| match topic {
+        "/state" => schema::schema(schema::names::STATE),
+        "/reference" => schema::schema(schema::names::REFERENCE),
+        "/command" => schema::schema(schema::names::COMMAND),
+        "/nmpc" => schema::schema(schema::names::NMPC),
+        "/safety" => schema::schema(schema::names::SAFETY),
+        "/task" => schema::schema(schema::names::TASK),
+        _ => None,
+    };
+    let mut plotted = 0;
+    for (id, p) in panels {
+        if id.starts_with("Plot!") {
+            for path in p["paths"].as_array().unwrap() {
+                let v = path["value"].as_str().unwrap();
+                let (topic, field) = v.split_once('.').unwrap();
+                let field = field.split('[').next().unwrap();
+                let s = schema_of(topic).unwrap_or_else(|| panic!("{id}: {topic} not served"));
+                assert!(
+                    s["properties"].get(field).is_some(),
+                    "{id}: {v}: no field {field} in {topic}'s schema"
+                );
+                plotted += 1;
+            }
+        } else if id.starts_with("RawMessages!") {
+            let t = p["topicPath"].as_str().unwrap();
+            assert!(schema_of(t).is_some(), "{id}: {t} not served");
+        } else if id.starts_with("3D!") {
+            assert_eq!(p["followTf"], gateway_core::live::ROOT_FRAME);
+            assert_eq!(
+                p["topics"][gateway_core::live::SCENE_TOPIC]["visible"],
+                true
+            );
+        }
+    }
+    // q and reference of each joint, and the commands.
+    assert!(plotted >= 9, "{plotted} plot paths");
+    let layout_text = layout["layout"].to_string();
+    for id in panels.keys() {
+        assert!(
+            layout_text.contains(id.as_str()),
+            "{id} is configured but not placed"
+        );
+    }
+}
