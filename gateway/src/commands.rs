@@ -746,6 +746,7 @@ mod tests {
             transport: TransportCounters::default(),
             link: None,
             log: Some(LogSummary::default()),
+            live: None,
             exit: rt::Exit::Shutdown,
             restored: FaultSet::EMPTY,
             state_error: None,

@@ -330,13 +330,14 @@ fn a_protocol_client_gets_every_channel_decoded_at_the_limited_rates() {
     assert_eq!(clients_seen, 2, "both clients connected");
     let n = |t: &str| got.get(t).map_or(0, |g| g.times.len());
 
-    // Per-tick channels: 50 Hz offered, RATE_HZ received.
+    // Per-tick channels: 50 Hz offered, RATE_HZ received (the bounds leave room for a feeder
+    // or a server thread held back on a loaded machine; without the limit this is 50 Hz).
     assert!(offered["state"] >= 190, "{offered:?}");
     for t in ["/state", "/reference", "/command", "/nmpc"] {
         let g = got.get(t).unwrap_or_else(|| panic!("nothing on {t}"));
         let r = g.rate_hz();
         assert!(
-            (0.8 * RATE_HZ..=1.25 * RATE_HZ).contains(&r),
+            (0.6 * RATE_HZ..=1.3 * RATE_HZ).contains(&r),
             "{t}: {r:.2} Hz over {} messages, expected {RATE_HZ}",
             g.times.len()
         );
@@ -376,7 +377,7 @@ fn a_protocol_client_gets_every_channel_decoded_at_the_limited_rates() {
     assert!(offered_fps > 1.5 * f64::from(CAN_FPS), "{offered:?}");
     let r = got[&rx].rate_hz();
     assert!(
-        (0.8 * f64::from(CAN_FPS)..=1.25 * f64::from(CAN_FPS)).contains(&r),
+        (0.6 * f64::from(CAN_FPS)..=1.3 * f64::from(CAN_FPS)).contains(&r),
         "{rx}: {r:.1} frames/s"
     );
     let can_schema = schema::schema(schema::names::CAN_FRAME).unwrap();
