@@ -184,3 +184,44 @@ fn demo_with_the_shipped_model_completes_the_task() {
     println!("{table}");
     let _ = std::fs::remove_dir_all(&out);
 }
+
+/// `gateway demo --live --realtime`: the live view is served (on a free port here) and fed
+/// every record without a drop, and the simulation runs at 1x wall-clock speed.
+#[test]
+fn demo_live_realtime_runs_at_wall_clock_speed_and_feeds_the_live_view() {
+    let configs = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs");
+    let mut cfg = GatewayConfig::embedded_demo(&configs).unwrap();
+    cfg.controller.mode = controller::config::Mode::Pid;
+    cfg.live.listen = "127.0.0.1:0".into();
+    // Three simulated seconds: enough to measure the pace, not the whole task.
+    if let Some(s) = cfg.sim.as_mut() {
+        s.max_duration_s = 3.0;
+        s.settle_s = 0.5;
+    }
+    let out = std::env::temp_dir().join(format!("gw-demo-live-{}", std::process::id()));
+    let wall = std::time::Instant::now();
+    let r = gateway::demo::run_with(
+        &cfg,
+        &out,
+        gateway::demo::DemoOptions {
+            live: true,
+            realtime: true,
+        },
+    )
+    .unwrap();
+    let wall_s = wall.elapsed().as_secs_f64();
+    let _ = std::fs::remove_dir_all(&out);
+    // Paced: the settle and the task took at least their simulated time of wall time.
+    assert!(wall_s >= 0.5 + r.task.duration_s, "{wall_s} s wall");
+    assert!(
+        (0.8..=1.05).contains(&r.task.realtime_factor),
+        "real-time factor {}",
+        r.task.realtime_factor
+    );
+    let (url, c) = r.live.clone().expect("the live view was served");
+    assert!(url.starts_with("ws://127.0.0.1:"), "{url}");
+    // 3.5 simulated seconds at 50 Hz: states, references, commands and CAN frames.
+    assert!(c.received > 4 * 150, "{c:?}");
+    assert_eq!(c.dropped_queue_full, 0, "{c:?}");
+    assert!(gateway::demo::table(&r).contains("live view"));
+}

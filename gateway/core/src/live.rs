@@ -7,7 +7,9 @@
 //! # What the tick pays
 //! [`LiveSink::offer`] is a `try_send` of the record (`Copy`, fixed size) into a preallocated
 //! bounded queue: it never blocks and never allocates; a full queue drops the record and
-//! counts it. Everything else happens on the `live-view` thread: thinning, JSON and protobuf
+//! counts it; the `live-view` thread takes the queue's contents every [`POLL_PERIOD`] rather
+//! than sleeping in a receive, so a `try_send` never has to wake it (no syscall on the tick).
+//! Everything else happens on that thread: thinning, JSON and protobuf
 //! encoding (only for channels a client subscribed to), and handing the bytes to the server,
 //! whose tasks run on a one-worker tokio runtime of their own (`live-ws`). The server keeps a
 //! bounded queue per client (`client_backlog_messages`) and drops the oldest messages of a
@@ -25,7 +27,7 @@ use std::collections::BTreeMap;
 use std::net::SocketAddr;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
-use std::sync::mpsc::{self, Receiver, RecvTimeoutError, SyncSender, TrySendError};
+use std::sync::mpsc::{self, Receiver, SyncSender, TryRecvError, TrySendError};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
@@ -46,6 +48,9 @@ pub const TF_TOPIC: &str = "/tf";
 pub const SCENE_TOPIC: &str = "/scene";
 /// How often `/scene` is re-sent.
 pub const SCENE_PERIOD: Duration = Duration::from_secs(1);
+/// How often the live view's thread takes what the tick queued (the queue holds
+/// `queue_records`, many periods' worth).
+pub const POLL_PERIOD: Duration = Duration::from_millis(10);
 /// The fixed frame of the 3D scene (docs/contracts.md's machine frame).
 pub const ROOT_FRAME: &str = "machine";
 
@@ -661,14 +666,19 @@ fn serve(
     };
     let mut p = publisher;
     let mut last_watch = Instant::now();
-    loop {
+    'serve: loop {
         if shared.stop.load(Ordering::Acquire) {
             break;
         }
-        match rx.recv_timeout(Duration::from_millis(100)) {
-            Ok(r) => p.handle(&r, Instant::now()),
-            Err(RecvTimeoutError::Timeout) => {}
-            Err(RecvTimeoutError::Disconnected) => break,
+        // Polled, not a blocking receive: a receiver asleep in `recv` would make every
+        // `try_send` on the tick a futex wake-up (a syscall and a context switch per record).
+        std::thread::sleep(POLL_PERIOD);
+        loop {
+            match rx.try_recv() {
+                Ok(r) => p.handle(&r, Instant::now()),
+                Err(TryRecvError::Empty) => break,
+                Err(TryRecvError::Disconnected) => break 'serve,
+            }
         }
         let now = Instant::now();
         p.periodic(now);

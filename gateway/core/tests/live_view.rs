@@ -491,3 +491,18 @@ fn the_foxglove_layout_names_served_channels_and_fields() {
         );
     }
 }
+
+/// A taken port fails the start with an error that names the address and `live.listen`.
+#[test]
+fn a_taken_port_is_a_clear_error_at_start() {
+    let cfg = common::demo_cfg();
+    let mut o = LiveOptions::from_config(&cfg, 0).unwrap();
+    o.listen = "127.0.0.1:0".parse().unwrap();
+    let first = LiveServer::start(o.clone()).unwrap();
+    o.listen = first.local_addr();
+    let e = LiveServer::start(o).unwrap_err().to_string();
+    assert!(
+        e.contains("live.listen") && e.contains(&first.local_addr().to_string()),
+        "{e}"
+    );
+}
