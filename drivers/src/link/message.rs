@@ -5,7 +5,7 @@
 //! | 1 goal | goal_id u32, form u8 (0 joints, 1 task), n u8, then joints: `q[3]` f32, or task: n × (`q[3]` f32, max_speed f32, marker u8) | 6 + 12, or 6 + 17 n (n = 1..=16) |
 //! | 2 mode request | mode u8 (0 idle, 1 run, 2 collect, 3 reset, 4 stop) | 1 |
 //! | 3 heartbeat | counter u32 | 4 |
-//! | 4 telemetry | mode u8, `q[3]`, `q̇[3]`, `u[3]`, engine_rpm f32, faults u32, `counters[4]` u32, goal_id u32, waypoint u8 | 66 |
+//! | 4 telemetry | mode u8, `q[3]`, `q̇[3]`, `u[3]`, engine_rpm f32, faults u64, `counters[4]` u32, goal_id u32, waypoint u8 | 70 |
 
 use crate::error::LinkError;
 
@@ -142,8 +142,9 @@ pub struct Telemetry {
     pub u: [f32; 3],
     /// Engine speed requested, rpm.
     pub engine_rpm: f32,
-    /// Latched fault bits (meaning owned by the gateway's supervisor).
-    pub faults: u32,
+    /// Latched fault bits (meaning owned by the gateway's supervisor; 64 bits since link
+    /// protocol version 3).
+    pub faults: u64,
     /// Counters (meaning owned by the gateway, e.g. ticks, overruns, CAN drops, link drops).
     pub counters: [u32; 4],
     /// Goal being executed (0 if none).
@@ -228,6 +229,10 @@ impl Reader<'_> {
     fn u8(&mut self) -> Result<u8, LinkError> {
         Ok(self.take::<1>()?[0])
     }
+    fn u64(&mut self) -> Result<u64, LinkError> {
+        Ok(u64::from_le_bytes(self.take()?))
+    }
+
     fn u32(&mut self) -> Result<u32, LinkError> {
         Ok(u32::from_le_bytes(self.take()?))
     }
@@ -361,7 +366,7 @@ pub fn read_body(kind: u8, body: &[u8]) -> Result<LinkMessage, LinkError> {
                 qd_rad_s: r.f32x3()?,
                 u: r.f32x3()?,
                 engine_rpm: r.f32()?,
-                faults: r.u32()?,
+                faults: r.u64()?,
                 counters: [r.u32()?, r.u32()?, r.u32()?, r.u32()?],
                 goal_id: r.u32()?,
                 waypoint: r.u8()?,

@@ -71,8 +71,9 @@ pub use replay::ReplayWindow;
 
 /// Magic bytes.
 pub const MAGIC: [u8; 2] = *b"XL";
-/// Protocol version (2: per-session keys and 16-byte session ids).
-pub const VERSION: u8 = 2;
+/// Protocol version (2: per-session keys and 16-byte session ids; 3: telemetry's fault bits
+/// are 64 wide). A datagram of another version is refused before anything else is read.
+pub const VERSION: u8 = 3;
 /// Header length.
 pub const HEADER_LEN: usize = 40;
 /// Largest tag.

@@ -1,4 +1,6 @@
-//! [`Fault`]: every check of the supervisor, one bit each in [`FaultSet`].
+//! [`Fault`]: every check of the supervisor, one bit each in [`FaultSet`] (a `u64`: bits
+//! 0..=31 are the original checks, 32 on the J1939 network-management and diagnostics ones;
+//! telemetry, the logs and the state file carry all 64 bits).
 
 /// One supervisor check. The discriminant is the bit in [`FaultSet`] and in telemetry.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
@@ -79,11 +81,30 @@ pub enum Fault {
     /// The persisted safety state (`safety.state_file`) could not be read, parsed or
     /// written: at start the gateway cannot know what was latched, so it comes up faulted.
     StateFile = 31,
+    /// A NAME of higher priority claimed the gateway's source address (J1939-81 contention):
+    /// the gateway gave the address up at once, sent Cannot Claim from 254 and sends nothing
+    /// more, not even the safe state (the valve drivers' own command time-out blocks the
+    /// sections). The `/safety` record `address_lost` names the contender's NAME. Only a
+    /// restart claims again.
+    AddressLost = 32,
+    /// A device the gateway listens to or commands claimed its address with a NAME other than
+    /// `[bus.names]` expects (another device at that address). The `/safety` record
+    /// `peer_name` names the address, the expected and the found NAME.
+    PeerName = 33,
+    /// A device the gateway listens to or commands had not claimed its address
+    /// `bus.names.claim_timeout_ms` after start (nor answered the gateway's Request for
+    /// Address Claimed); or the gateway's own claim had not held by then.
+    PeerMissing = 34,
+    /// The valve driver reports an active DTC in its DM1 (single frame or BAM). The trip's
+    /// value is the SPN, its limit the FMI; a `/safety` `peer_dtc` record per code.
+    ValveDtc = 35,
+    /// The engine ECU reports an active DTC in its DM1. Value SPN, limit FMI, as above.
+    EngineDtc = 36,
 }
 
 impl Fault {
     /// Every fault, in bit order.
-    pub const ALL: [Fault; 32] = [
+    pub const ALL: [Fault; 37] = [
         Self::BoomSensorTimeout,
         Self::ArmSensorTimeout,
         Self::SwingSensorTimeout,
@@ -116,11 +137,16 @@ impl Fault {
         Self::ForeignCommander,
         Self::UncleanShutdown,
         Self::StateFile,
+        Self::AddressLost,
+        Self::PeerName,
+        Self::PeerMissing,
+        Self::ValveDtc,
+        Self::EngineDtc,
     ];
 
     /// Its bit in [`FaultSet::bits`].
     #[must_use]
-    pub const fn bit(self) -> u32 {
+    pub const fn bit(self) -> u64 {
         1 << (self as u8)
     }
 
@@ -160,6 +186,11 @@ impl Fault {
             Self::ForeignCommander => "foreign_commander",
             Self::UncleanShutdown => "unclean_shutdown",
             Self::StateFile => "state_file",
+            Self::AddressLost => "address_lost",
+            Self::PeerName => "peer_name",
+            Self::PeerMissing => "peer_missing",
+            Self::ValveDtc => "valve_dtc",
+            Self::EngineDtc => "engine_dtc",
         }
     }
 
@@ -172,7 +203,7 @@ impl Fault {
 
 /// Names of the fault bits set in `bits`.
 #[must_use]
-pub fn fault_names(bits: u32) -> Vec<&'static str> {
+pub fn fault_names(bits: u64) -> Vec<&'static str> {
     Fault::ALL
         .iter()
         .filter(|f| bits & f.bit() != 0)
@@ -188,7 +219,7 @@ impl core::fmt::Display for Fault {
 
 /// A set of faults.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default)]
-pub struct FaultSet(u32);
+pub struct FaultSet(u64);
 
 impl FaultSet {
     /// No fault.
@@ -196,8 +227,21 @@ impl FaultSet {
 
     /// The raw bits.
     #[must_use]
-    pub const fn bits(self) -> u32 {
+    pub const fn bits(self) -> u64 {
         self.0
+    }
+
+    /// The set with exactly `bits`; bits without a [`Fault`] are dropped (a newer peer's
+    /// telemetry or log read by an older build).
+    #[must_use]
+    pub const fn from_bits(bits: u64) -> Self {
+        let mut known = 0u64;
+        let mut i = 0;
+        while i < Fault::ALL.len() {
+            known |= Fault::ALL[i].bit();
+            i += 1;
+        }
+        Self(bits & known)
     }
 
     /// `true` if none.

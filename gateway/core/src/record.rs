@@ -126,7 +126,7 @@ pub struct StateRecord {
     /// Mass of that load (kg), 0 when released.
     pub payload_kg: f64,
     /// Latched fault bits ([`Fault::bit`]).
-    pub faults: u32,
+    pub faults: u64,
 }
 
 /// `/reference`: the reference at the next tick and where it is heading.
@@ -259,7 +259,7 @@ pub struct SafetyRecord {
     /// The event.
     pub event: SafetyEvent,
     /// Latched fault bits after it.
-    pub faults: u32,
+    pub faults: u64,
 }
 
 /// Why a datagram was dropped (the drivers' [`drivers::LinkError`], flattened).

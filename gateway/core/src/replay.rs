@@ -67,9 +67,9 @@ pub struct ReplayReport {
     /// Ticks where the modes differ.
     pub mode_mismatch_ticks: u64,
     /// Fault bits latched in the recording at its end.
-    pub recorded_faults: u32,
+    pub recorded_faults: u64,
     /// … and in the replay.
-    pub replayed_faults: u32,
+    pub replayed_faults: u64,
     /// The log ended early (crash): replayed up to there.
     pub truncated: bool,
 }

@@ -104,7 +104,7 @@ pub struct TaskReport {
     /// One result per finished waypoint.
     pub waypoints: Vec<WaypointResult>,
     /// Latched fault bits at the end.
-    pub faults: u32,
+    pub faults: u64,
     /// Names of the latched faults.
     pub fault_names: Vec<&'static str>,
     /// The paper's flow efficiency E (eq. 14) over the task.

@@ -132,8 +132,8 @@ impl<'a> Obj<'a> {
         self
     }
 
-    pub(crate) fn faults(&mut self, bits: u32) -> &mut Self {
-        self.u64("faults", u64::from(bits));
+    pub(crate) fn faults(&mut self, bits: u64) -> &mut Self {
+        self.u64("faults", bits);
         self.key("fault_names");
         self.out.push('[');
         let mut first = true;

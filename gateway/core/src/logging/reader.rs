@@ -472,7 +472,7 @@ pub fn decode_state(v: &Value) -> Option<StateRecord> {
         grapple_pin_m: arr(&v["grapple_pin_m"])?,
         payload_attached: v["payload_attached"].as_bool()?,
         payload_kg: f(&v["payload_kg"])?,
-        faults: u32::try_from(u(&v["faults"])?).ok()?,
+        faults: u(&v["faults"])?,
     })
 }
 

@@ -27,7 +27,7 @@ fn string(desc: &str) -> Value {
 
 fn faults() -> [(&'static str, Value); 2] {
     [
-        ("faults", int("latched fault bits")),
+        ("faults", int("latched fault bits, 64 wide (bit n = fault n; fault_names spells them out)")),
         (
             "fault_names",
             json!({"type": "array", "items": {"type": "string"}, "description": "latched faults by name"}),
