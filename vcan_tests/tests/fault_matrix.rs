@@ -20,6 +20,11 @@
 //! this boot) widens the configured timeouts, and an allowance of the lateness that overlay
 //! covers is added to each bound; both are printed in the report.
 //!
+//! J1939 (issue 16): a DM1 from the valve driver is a scenario like the others; the gateway's
+//! own DM1 must follow within 1 s and is decoded at the end with cantools and the DBC; a third
+//! gateway life ends with a higher-priority NAME taking its address while it moves (Cannot
+//! Claim, silence, and the valve driver blocking on its own command time-out, measured).
+//!
 //! Run by `vcan-runner`; `vcan-runner --report docs/safety/validation-report.md` writes the
 //! report there (otherwise to `target/vcan-runner/validation-report.md` or the temp dir).
 
@@ -558,6 +563,75 @@ impl Matrix {
         );
         self.rows.push(row);
     }
+}
+
+/// A DM1 with at least one active code.
+fn dm1_active(_: &BusMap, f: &CanFrame) -> bool {
+    drivers::dm1::Dm1::decode(f).is_ok_and(|(_, d)| !d.dtcs.is_empty())
+}
+
+fn hex(b: &[u8]) -> String {
+    b.iter().map(|x| format!("{x:02X}")).collect()
+}
+
+/// Decodes `frame` with `cantools` and `configs/excavator.dbc` (the venv `vcan-runner` makes
+/// under `target/vcan-runner/cantools-venv`, named by `VCAN_CANTOOLS_PYTHON`) and checks the
+/// lamps, SPN and FMI against the gateway's table.
+fn cantools_row(frame: Option<&CanFrame>) -> Row {
+    let (spn, fmi, _) = gateway_core::safety::Fault::ValveDtc.dtc();
+    let mut row = Row {
+        scenario: "cantools decodes the gateway's DM1 with configs/excavator.dbc".into(),
+        requirement: "the DBC describes the gateway's DM1".into(),
+        expected: format!(
+            "DM1: SPN {spn} (SPN_Low + SPN_High << 16), FMI {fmi}, amber and red stop lamps 1"
+        ),
+        ..Row::default()
+    };
+    let Some(f) = frame else {
+        row.observed = "no DM1 of the gateway's to decode".into();
+        return row;
+    };
+    let Ok(py) = std::env::var("VCAN_CANTOOLS_PYTHON") else {
+        row.observed =
+            "VCAN_CANTOOLS_PYTHON unset: run through vcan-runner, which makes the cantools venv"
+                .into();
+        return row;
+    };
+    let script = "import cantools, json, sys\n\
+                  db = cantools.database.load_file(sys.argv[1])\n\
+                  m = db.get_message_by_frame_id(int(sys.argv[2], 16))\n\
+                  print(json.dumps({'name': m.name, 'signals': {k: int(v) for k, v in m.decode(bytes.fromhex(sys.argv[3]), decode_choices=False).items()}}))\n";
+    let out = Command::new(&py)
+        .arg("-c")
+        .arg(script)
+        .arg(repo().join("configs/excavator.dbc"))
+        .arg(format!("{:X}", f.id()))
+        .arg(hex(f.data()))
+        .output();
+    let out = match out {
+        Ok(o) if o.status.success() => o,
+        Ok(o) => {
+            row.observed = format!("cantools failed: {}", String::from_utf8_lossy(&o.stderr));
+            return row;
+        }
+        Err(e) => {
+            row.observed = format!("cannot run {py}: {e}");
+            return row;
+        }
+    };
+    let text = String::from_utf8_lossy(&out.stdout).trim().to_string();
+    let v: serde_json::Value = serde_json::from_str(&text).unwrap_or_default();
+    let sg = &v["signals"];
+    let got_spn =
+        sg["DM1_SPN_Low"].as_u64().unwrap_or(0) + (sg["DM1_SPN_High"].as_u64().unwrap_or(0) << 16);
+    row.pass = v["name"] == "DM1"
+        && got_spn == u64::from(spn)
+        && sg["DM1_FMI"].as_u64() == Some(u64::from(fmi))
+        && sg["DM1_AmberWarningLamp"].as_u64() == Some(1)
+        && sg["DM1_RedStopLamp"].as_u64() == Some(1);
+    row.observed = format!("{:08X}#{} → {text}", f.id(), hex(f.data()));
+    println!("fault_matrix: cantools: {} ({})", row.pass, row.observed);
+    row
 }
 
 fn panic_text(p: &Box<dyn std::any::Any + Send>) -> String {
@@ -1236,6 +1310,77 @@ fn fault_matrix_on_vcan0() {
         &mut |_| {},
     );
 
+    // --- a DM1 from the valve driver (issue 16) ---------------------------------------------
+    let t_dm1 = std::cell::Cell::new(0.0f64);
+    m.fault(
+        "the valve driver reports a DTC in its DM1 (plant: `valves dm1 spn=520300 fmi=3`)",
+        "an active code in a valve driver's DM1 is a fault naming its SPN and FMI; safe state within one tick",
+        [20.0, 0.0, 0.0],
+        0,
+        &["valve_dtc"],
+        tick,
+        Evidence::FirstFaulty(0x18FE_CA80, dm1_active),
+        &mut |m| {
+            let t = m.inj.send("valves dm1 spn=520300 fmi=3");
+            t_dm1.set(t);
+            t
+        },
+        &mut |m| {
+            m.inj.send("valves dm1 clear");
+        },
+    );
+    // The gateway's own DM1 with that fault, within 1 s of it (single frame: one code).
+    let mut dm1_row = Row {
+        scenario: "the gateway's own DM1 after the valve driver's DTC".into(),
+        requirement: "latched faults broadcast as DM1 at once on change (PGN 65226 from the gateway's address; valve_dtc = SPN 520483 FMI 31, amber and red stop lamps)".into(),
+        expected: "a DM1 from 0x27 with SPN 520483 FMI 31 within 1000 ms of the valve driver's DM1".into(),
+        bound_ms: Some(1000.0),
+        ..Row::default()
+    };
+    let t_plant_dm1 = m
+        .dump
+        .frames
+        .iter()
+        .find(|(t, f)| f.id() == 0x18FE_CA80 && *t >= t_dm1.get() - 5e3 && dm1_active(&m.bus, f))
+        .map(|(t, _)| *t);
+    let (spn, fmi, _) = gateway_core::safety::Fault::ValveDtc.dtc();
+    let our_dm1 = t_plant_dm1.and_then(|t0| {
+        m.dump.frames.iter().find(|(t, f)| {
+            *t >= t0
+                && f.id() == 0x18FE_CA27
+                && drivers::dm1::Dm1::decode(f).is_ok_and(|(_, d)| {
+                    d.dtcs
+                        .as_slice()
+                        .iter()
+                        .any(|c| c.spn() == spn && c.fmi() == fmi)
+                })
+        })
+    });
+    let gateway_dm1_frame = our_dm1.map(|(_, f)| *f);
+    match (t_plant_dm1, our_dm1) {
+        (Some(t0), Some((t1, f))) => {
+            let r = (t1 - t0) * 1e-3;
+            dm1_row.reaction_ms = Some(r);
+            dm1_row.pass = r <= 1000.0;
+            dm1_row.observed = format!(
+                "{:08X}#{} {r:.1} ms after the valve driver's DM1",
+                f.id(),
+                hex(f.data())
+            );
+        }
+        (t0, _) => {
+            dm1_row.observed = format!(
+                "valve driver's DM1 seen: {}; the gateway's DM1 with the code: not seen",
+                t0.is_some()
+            );
+        }
+    }
+    println!(
+        "fault_matrix: gateway DM1: {} ({})",
+        dm1_row.pass, dm1_row.observed
+    );
+    m.rows.push(dm1_row);
+
     // --- kill -9 while moving: the plant's valve driver blocks on its own ------------------
     let mut kill_row = Row {
         scenario: "gateway killed with SIGKILL while moving".into(),
@@ -1447,11 +1592,146 @@ fn fault_matrix_on_vcan0() {
         exit_row.observed = status.map_or("no exit within 10 s".into(), |s| s.to_string());
     }
     m.rows.push(exit_row);
+
+    // --- a higher-priority NAME takes the gateway's address (issue 16): a third life -------
+    let own = m.bus.config().names.gateway.name().unwrap();
+    let contender = drivers::Name::from_raw(own.raw() - 1);
+    let mut claim_row = Row {
+        scenario: format!(
+            "a second node claims the gateway's address 0x27 with a higher-priority NAME ({:#018X}) while moving",
+            contender.raw()
+        ),
+        requirement: "J1939-81: give the address up at once, Cannot Claim from 254, nothing more from 0x27 (not even the safe state), address_lost latched; the valve driver blocks on its own command time-out".into(),
+        expected: format!(
+            "Cannot Claim within 153 ms (+{:.0} allowance); no other frame from 0x27; address_lost latched; every section reports Block within {:.0} ms (+{:.0}) of the gateway's last frame",
+            m.b.allowance_ms,
+            m.b.plant_valve_timeout_ms + m.b.plant_flow_period_ms,
+            m.b.allowance_ms
+        ),
+        bound_ms: Some(m.b.plant_valve_timeout_ms + m.b.plant_flow_period_ms + m.b.allowance_ms),
+        ..Row::default()
+    };
+    let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+        // The third life logs where the first did (the small disk is full); it comes up with
+        // the second's log_failure latched, so a reset first.
+        m.gateway = Some(start_gateway(&m.dir, &cfg_a));
+        m.station.until(
+            Duration::from_secs(30),
+            "telemetry from the third gateway",
+            |v| !v["mode"].is_null(),
+        );
+        m.reset();
+        m.start_moving([20.0, 0.0, 0.0], 0);
+        let claim = drivers::claim::ClaimMessage::AddressClaimed {
+            name: contender,
+            source: 0x27,
+            destination: 255,
+        }
+        .encode();
+        let t = unix_us();
+        send_frame(&m.can, &claim);
+        let v = m
+            .station
+            .until(Duration::from_secs(5), "address_lost", |v| {
+                faults(v).iter().any(|n| n == "address_lost")
+            });
+        std::thread::sleep(Duration::from_millis(
+            (m.b.plant_valve_timeout_ms + m.b.plant_flow_period_ms + m.b.allowance_ms) as u64 + 500,
+        ));
+        m.dump.update();
+        (t, v, claim)
+    }));
+    match r {
+        Ok((t_send, v, claim)) => {
+            let frames = &m.dump.frames;
+            // The contending frame as candump saw it.
+            let t_c = frames
+                .iter()
+                .find(|(ts, f)| *ts >= t_send - 5e3 && *f == claim)
+                .map(|(ts, _)| *ts);
+            let cannot = t_c.and_then(|tc| {
+                frames
+                    .iter()
+                    .find(|(ts, f)| {
+                        *ts >= tc
+                            && f.id() == 0x18EE_FFFE
+                            && drivers::Name::from_bytes(*f.data_padded()) == own
+                    })
+                    .map(|(ts, _)| (ts - tc) * 1e-3)
+            });
+            let after: Vec<&(f64, CanFrame)> = t_c.map_or(Vec::new(), |tc| {
+                frames
+                    .iter()
+                    .filter(|(ts, f)| *ts > tc && f.is_extended() && f.id() & 0xFF == 0x27)
+                    .collect()
+            });
+            let last = t_c.and_then(|tc| {
+                frames
+                    .iter()
+                    .rev()
+                    .find(|(ts, f)| {
+                        *ts <= tc && f.is_extended() && f.id() & 0xFF == 0x27 && *f != claim
+                    })
+                    .map(|(ts, _)| *ts)
+            });
+            let mut blocked = [false; 3];
+            let mut when = None;
+            for (ts, f) in frames
+                .iter()
+                .filter(|(ts, _)| last.is_some_and(|l| *ts > l))
+            {
+                if let Ok(BusMessage::EstimatedFlow { joint, flow }) = m.bus.classify(f) {
+                    blocked[joint.index()] = flow.state == ValveState::Block;
+                    if blocked.iter().all(|b| *b) {
+                        when = Some(*ts);
+                        break;
+                    }
+                }
+            }
+            let react = last.zip(when).map(|(l, w)| (w - l) * 1e-3);
+            let lost = faults(&v).iter().any(|n| n == "address_lost");
+            claim_row.reaction_ms = react;
+            claim_row.pass = lost
+                && after.is_empty()
+                && cannot.is_some_and(|c| c <= 153.0 + m.b.allowance_ms)
+                && react.is_some_and(|r| r <= claim_row.bound_ms.unwrap());
+            claim_row.observed = format!(
+                "latched {}; Cannot Claim {}; frames from 0x27 after the contender's claim: {}; every section reports Block {} after the gateway's last frame",
+                faults(&v).join(", "),
+                cannot.map_or("NOT SEEN".into(), |c| format!("{c:.1} ms after it")),
+                after.len(),
+                react.map_or("NOT SEEN".into(), |r| format!("{r:.1} ms")),
+            );
+            m.trips.push((
+                vec!["address_lost".into()],
+                t_send - 1e6,
+                unix_us(),
+                m.rows.len(),
+            ));
+        }
+        Err(p) => claim_row.observed = format!("scenario failed: {}", panic_text(&p)),
+    }
+    println!(
+        "fault_matrix: address contention: {} ({})",
+        claim_row.pass, claim_row.observed
+    );
+    m.rows.push(claim_row);
+    if let Some(mut g) = m.gateway.take() {
+        signal(g.0.id(), libc::SIGTERM);
+        let end = Instant::now() + Duration::from_secs(10);
+        while g.0.try_wait().unwrap().is_none() && Instant::now() < end {
+            std::thread::sleep(Duration::from_millis(50));
+        }
+    }
     m.station.heartbeat_on.store(false, Ordering::Relaxed);
     drop(plant);
     std::thread::sleep(Duration::from_millis(300));
     drop(candump);
     let _ = t_kill;
+
+    // --- cantools reads the gateway's DM1 with the DBC (no process launched earlier: every
+    // launch stalls UML's CPU) ----------------------------------------------------------------
+    m.rows.push(cantools_row(gateway_dm1_frame.as_ref()));
 
     // --- nothing lost from the log --------------------------------------------------------
     let mut files = mcap_files(&dir.join("logs"));

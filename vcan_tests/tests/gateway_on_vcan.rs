@@ -8,8 +8,10 @@
 //!    at nice -15) are timed for a few seconds; the wake-up lateness histogram is printed as
 //!    one JSON line, and inside User-Mode Linux the timing overlay merged over the bench
 //!    config is derived from it (natively the bench config runs unchanged);
-//! 1. start-up: the gateway arms (idle, no fault) once the plant's sensors arrive; candump sees
-//!    its valve commands and TSC1 at 50 Hz;
+//! 1. start-up: the gateway claims its J1939 address first (candump: its Address Claimed,
+//!    250 ms of nothing from it, its Request for Address Claimed, then its valve commands),
+//!    and arms (idle, no fault) once the plant's devices are verified and their sensors
+//!    arrive; candump sees its valve commands and TSC1 at 50 Hz;
 //! 2. goal + run over the link: the machine moves towards the goal;
 //! 3. injection of one boom-inclinometer frame with figure of merit "error" (written to vcan0
 //!    from this process): the gateway latches a fault and the bus carries the safe state
@@ -241,9 +243,11 @@ fn scenario(controller: &str, attempt: u32) -> bool {
         std::thread::sleep(Duration::from_millis(300));
         drop(candump);
 
-        let dump = parse_candump(&std::fs::read_to_string(&dump_path).unwrap());
+        let dump_text = std::fs::read_to_string(&dump_path).unwrap();
+        let dump = parse_candump(&dump_text);
         let cmds = valve_commands(&bus, &dump);
         assert!(!cmds.is_empty(), "candump saw no valve command");
+        j1939_start_up(&bus, &dump, &dump_text, cmds[0].0);
         // Rates while armed (between re-arm and the bus-off run): 50 Hz per section.
         let armed: Vec<_> = cmds
             .iter()
@@ -396,6 +400,82 @@ fn scenario(controller: &str, attempt: u32) -> bool {
             false
         }
         Err(p) => std::panic::resume_unwind(p),
+    }
+}
+
+/// J1939 start-up as candump saw it (issue 16): the gateway's first frame is its Address
+/// Claimed with the configured NAME; nothing else comes from its address for 250 ms; its
+/// first valve command comes after that, and after its Request for Address Claimed. Prints
+/// the start-up excerpt (the claims, then the first traffic).
+fn j1939_start_up(bus: &BusMap, dump: &[(f64, drivers::CanFrame)], text: &str, t_first_cmd: f64) {
+    use drivers::claim::{ClaimMessage, Request};
+    let sa = bus.config().gateway_address;
+    let own = bus.config().names.gateway.name().unwrap();
+    let ours: Vec<&(f64, drivers::CanFrame)> = dump
+        .iter()
+        .filter(|(_, f)| f.is_extended() && (f.id() & 0xFF) as u8 == sa)
+        .collect();
+    let (t_claim, first) = ours.first().expect("a frame from the gateway");
+    assert_eq!(
+        ClaimMessage::decode(first).ok(),
+        Some(ClaimMessage::AddressClaimed {
+            name: own,
+            source: sa,
+            destination: 255
+        }),
+        "the gateway's first frame is not its address claim: {first:?}"
+    );
+    let (t_second, _) = ours[1];
+    assert!(
+        t_second - t_claim >= 250_000.0,
+        "a frame {:.1} ms after the claim (nothing but the claim for 250 ms)",
+        (t_second - t_claim) * 1e-3
+    );
+    let t_req = ours
+        .iter()
+        .find(|(_, f)| Request::decode(f).is_ok_and(|r| r.pgn == 0xEE00))
+        .map(|(t, _)| *t)
+        .expect("the gateway's Request for Address Claimed");
+    assert!(t_claim < &t_req && t_req <= t_first_cmd);
+    // The devices' claims: every address the gateway reads or commands.
+    for dev in [0xE2u8, 0xE3, 0xE4, 0x80, 0x00] {
+        assert!(
+            dump.iter().any(|(_, f)| matches!(ClaimMessage::decode(f),
+                Ok(ClaimMessage::AddressClaimed { source, .. }) if source == dev)),
+            "no claim of {dev:#04x} on the bus"
+        );
+    }
+    let lines: Vec<&str> = text.lines().collect();
+    let i_claim = lines
+        .iter()
+        .position(|l| l.contains(" 18EEFF27#"))
+        .unwrap_or(0);
+    let i_cmd = parse_candump(text)
+        .iter()
+        .position(|(t, _)| *t >= t_first_cmd)
+        .unwrap_or(i_claim);
+    println!(
+        "gateway_on_vcan: J1939 start-up (claim {:.1} ms before the first valve command; request {:.1} ms after the claim); candump excerpt (the plant's first frames; then from the gateway's claim, its frames and network management only, until its first valve command; then everything):",
+        (t_first_cmd - t_claim) * 1e-3,
+        (t_req - t_claim) * 1e-3
+    );
+    for l in lines.iter().take(8) {
+        println!("  {l}");
+    }
+    println!("  ...");
+    let nm = |l: &str| {
+        l.split_whitespace().nth(2).is_some_and(|f| {
+            f.get(6..8) == Some("27") || f.get(2..4) == Some("EE") || f.get(2..4) == Some("EA")
+        })
+    };
+    for l in lines[i_claim..i_cmd.min(lines.len())]
+        .iter()
+        .filter(|l| nm(l))
+    {
+        println!("  {l}");
+    }
+    for l in &lines[i_cmd.min(lines.len())..(i_cmd + 16).min(lines.len())] {
+        println!("  {l}");
     }
 }
 

@@ -2,6 +2,9 @@
 //! 0..=31 are the original checks, 32 on the J1939 network-management and diagnostics ones;
 //! telemetry, the logs and the state file carry all 64 bits).
 
+/// SPN of bit 0 in the gateway's DM1 ([`Fault::dtc`]): 0x7F100, proprietary range.
+pub const SPN_BASE: u32 = 520_448;
+
 /// One supervisor check. The discriminant is the bit in [`FaultSet`] and in telemetry.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 #[repr(u8)]
@@ -194,6 +197,58 @@ impl Fault {
         }
     }
 
+    /// The DTC the gateway's DM1 reports this fault as: `(SPN, FMI, red stop lamp)`. Every
+    /// fault also lights the amber warning lamp. The SPN is `SPN_BASE + bit`, in J1939's
+    /// proprietary range (the plant's valve-driver codes use 520192 + section). FMIs
+    /// (J1939-73): 2 data erratic or incorrect, 7 mechanical system not responding, 9
+    /// abnormal update rate, 12 bad intelligent device, 13 out of calibration, 14 special
+    /// instructions, 19 received network data in error, 31 condition exists. Red stop: the
+    /// machine itself is suspect (hydraulics not following, someone else commanding, a
+    /// device's own fault). The table is in docs/contracts.md and docs/j1939.md.
+    #[must_use]
+    pub const fn dtc(self) -> (u32, u8, bool) {
+        let fmi = match self {
+            Self::BoomSensorTimeout
+            | Self::ArmSensorTimeout
+            | Self::SwingSensorTimeout
+            | Self::EngineTimeout
+            | Self::ValveFeedbackTimeout
+            | Self::CommandStale
+            | Self::LinkLoss
+            | Self::PeerMissing => 9,
+            Self::BoomSensorInvalid
+            | Self::ArmSensorInvalid
+            | Self::SwingSensorInvalid
+            | Self::BoomSensorRange
+            | Self::ArmSensorRange
+            | Self::BoomSensorRate
+            | Self::ArmSensorRate
+            | Self::SwingSensorRate
+            | Self::RollMismatch
+            | Self::SwingSpeedMismatch
+            | Self::FrozenReading => 2,
+            Self::NoResponse | Self::ValveMismatch | Self::ResetTimeout => 7,
+            Self::JointLimit | Self::Workspace => 14,
+            Self::LoopOverrun
+            | Self::ControllerFault
+            | Self::BusOff
+            | Self::LogFailure
+            | Self::StateFile => 12,
+            Self::LinkRejects | Self::LinkFlood | Self::ForeignCommander => 19,
+            Self::PeerName => 13,
+            Self::UncleanShutdown | Self::AddressLost | Self::ValveDtc | Self::EngineDtc => 31,
+        };
+        let red = matches!(
+            self,
+            Self::NoResponse
+                | Self::ValveMismatch
+                | Self::ForeignCommander
+                | Self::ValveDtc
+                | Self::EngineDtc
+        );
+        (SPN_BASE + self as u32, fmi, red)
+    }
+
     /// The fault named `name` ([`Fault::name`]), if any.
     #[must_use]
     pub fn from_name(name: &str) -> Option<Self> {
@@ -300,5 +355,40 @@ mod tests {
             assert_eq!(Fault::from_name(f.name()), Some(f));
         }
         assert_eq!(Fault::from_name("no_such_fault"), None);
+    }
+
+    /// The Fault → DTC table in docs/contracts.md is this code's (one row per fault, exactly).
+    #[test]
+    fn the_dtc_table_in_the_contracts_is_the_code() {
+        let doc = std::fs::read_to_string(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/../../docs/contracts.md"
+        ))
+        .unwrap();
+        let fmi_text = |f: u8| match f {
+            2 => "data erratic or incorrect",
+            7 => "mechanical system not responding",
+            9 => "abnormal update rate",
+            12 => "bad intelligent device",
+            13 => "out of calibration",
+            14 => "special instructions",
+            19 => "received network data in error",
+            31 => "condition exists",
+            _ => "?",
+        };
+        let mut spns = std::collections::BTreeSet::new();
+        for f in Fault::ALL {
+            let (spn, fmi, red) = f.dtc();
+            assert!(spns.insert(spn), "SPN {spn} twice");
+            assert!((520_192..=524_287).contains(&spn), "proprietary range");
+            let row = format!(
+                "| `{}` ({}) | {spn} | {fmi} ({}) | amber{} |",
+                f.name(),
+                f as u8,
+                fmi_text(fmi),
+                if red { " + red stop" } else { "" }
+            );
+            assert!(doc.contains(&row), "docs/contracts.md lacks the row {row}");
+        }
     }
 }

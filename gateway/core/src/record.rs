@@ -249,6 +249,34 @@ pub enum SafetyEvent {
         /// To.
         to: Mode,
     },
+    /// A higher-priority NAME took our address (with `address_lost` tripped).
+    AddressLost {
+        /// Our address.
+        address: u8,
+        /// The contender's NAME (J1939-81, 64 bits as sent, little-endian on the wire).
+        contender: u64,
+    },
+    /// A device's address was claimed by a NAME other than `[bus.names]` expects.
+    PeerName {
+        /// The device's address.
+        address: u8,
+        /// The NAME the config expects there.
+        expected: u64,
+        /// The NAME heard.
+        found: u64,
+    },
+    /// A device reported an active DTC in its DM1 (one record per code when its list
+    /// changes).
+    PeerDtc {
+        /// The device's address.
+        address: u8,
+        /// Suspect parameter number.
+        spn: u32,
+        /// Failure mode identifier.
+        fmi: u8,
+        /// Occurrence count.
+        occurrence: u8,
+    },
 }
 
 /// `/safety`.

@@ -612,7 +612,13 @@ pub async fn run(
 /// transport does not take for up to 100 ms (a full queue drains at bus speed). Returns the
 /// frames sent.
 pub async fn send_safe_state(gw: &mut Gateway, io: &mut RtIo) -> u32 {
-    let frames = gw.safe_state_frames();
+    let Some(frames) = gw.safe_state_frames() else {
+        tracing::warn!(
+            "our J1939 address is not held: no safe state sent at exit (the valve drivers' \
+             command time-out blocks the sections)"
+        );
+        return 0;
+    };
     let now_ns = gw.clock().now_ns();
     let deadline = Instant::now() + Duration::from_millis(100);
     let mut sent = 0;

@@ -237,9 +237,11 @@ fn shell_ticks_at_50_hz_serves_the_link_and_leaves_the_safe_state() {
             _ => None,
         })
         .collect();
+    // 2.6 s at 50 Hz, less the first 250 ms (and the tick that notices it) while the
+    // address claim settles: nothing but the claim goes out before.
     let per_joint = valves.len() / 3;
     assert!(
-        (120..=135).contains(&per_joint),
+        (105..=122).contains(&per_joint),
         "{per_joint} commands per section"
     );
     // The last command of every section is Block with zero flow: the safe state at exit.

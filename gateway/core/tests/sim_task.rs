@@ -81,7 +81,10 @@ fn a_run_request_at_start_up_waits_for_the_devices_then_expires() {
     assert_eq!(sim.gateway().mode(), gateway_core::record::Mode::Run);
     // With the arm inclinometer silent the request expires after 2 s and is refused.
     let mut sim = sim_with(&cfg, pid_law(&cfg), false, 0.0);
-    sim.set_rx_filter(Some(Box::new(|_, f| (f.id() & 0xFF) != 0xE3)));
+    // (Its address claim still comes through: the device is there, its data is not.)
+    sim.set_rx_filter(Some(Box::new(|_, f| {
+        (f.id() & 0xFF) != 0xE3 || (f.id() >> 8) & 0x3FF00 == 0xEE00
+    })));
     sim.gateway_mut()
         .request_mode(0, drivers::link::ModeRequest::Run);
     let mut log = Log::default();

@@ -85,14 +85,22 @@ fn main() -> Result<()> {
             (Some(iface), None) => {
                 let sock = socketcan::tokio::CanSocket::open(iface)
                     .with_context(|| format!("opening SocketCAN interface {iface}"))?;
-                // The devices listen to the gateway only (valve commands, TSC1, payload: all
-                // from its source address), as their controllers filter in hardware: other
+                // The devices listen to the gateway (valve commands, TSC1, payload: all from
+                // its source address) and to J1939 network management from anyone (Address
+                // Claimed / Cannot Claim, PGN 60928, and Request, 59904, so a contender for a
+                // device's address is seen), as their controllers filter in hardware: other
                 // traffic, a flood included, never reaches this loop.
                 let sa = u32::from(tables.bus.gateway_address);
                 let eff = 0x8000_0000; // CAN_EFF_FLAG
+                // PF (with DP/EDP) only: any priority, destination and source.
+                let pf_mask = eff | 0x03FF_0000;
                 socketcan::SocketOptions::set_filters(
                     &sock,
-                    &[socketcan::CanFilter::new(eff | sa, eff | 0xFF)],
+                    &[
+                        socketcan::CanFilter::new(eff | sa, eff | 0xFF),
+                        socketcan::CanFilter::new(eff | 0x00EE_0000, pf_mask),
+                        socketcan::CanFilter::new(eff | 0x00EA_0000, pf_mask),
+                    ],
                 )
                 .with_context(|| format!("setting the receive filter on {iface}"))?;
                 Transport::Can(sock)

@@ -99,6 +99,15 @@ fn main() -> Result<()> {
         unsafe { std::env::set_var("VCAN_REPORT", abs) };
     }
 
+    // cantools for the fault matrix's DM1 decode: a venv under target/ made once (pip from
+    // the package registry, on the host: UML has no network), reused after.
+    match cantools_venv(&target_dir.join("vcan-runner/cantools-venv")) {
+        Ok(py) => unsafe { std::env::set_var("VCAN_CANTOOLS_PYTHON", py) },
+        Err(e) => println!(
+            "vcan-runner: no cantools venv ({e:#}); the fault matrix's cantools row will fail"
+        ),
+    }
+
     let results = match detect(args.force_uml)? {
         Environment::Host => {
             println!("vcan-runner: host has vcan0/vcan1; running directly");
@@ -115,6 +124,7 @@ fn main() -> Result<()> {
                 "VCAN_TESTS_JSON",
                 "EXCAVATOR_BIN_DIR",
                 "VCAN_REPORT",
+                "VCAN_CANTOOLS_PYTHON",
             ]
             .iter()
             .filter_map(|k| std::env::var(k).ok().map(|v| (k.to_string(), v)))
@@ -147,4 +157,36 @@ fn main() -> Result<()> {
         bail!("{failed} vcan test binaries failed");
     }
     Ok(())
+}
+
+/// `dir/bin/python` with `cantools` importable: made with `python3 -m venv` and `pip install
+/// cantools` when missing.
+fn cantools_venv(dir: &std::path::Path) -> Result<PathBuf> {
+    let py = dir.join("bin/python");
+    let works = |py: &std::path::Path| {
+        Command::new(py)
+            .args(["-c", "import cantools"])
+            .status()
+            .is_ok_and(|s| s.success())
+    };
+    if works(&py) {
+        return Ok(std::path::absolute(&py)?);
+    }
+    println!("vcan-runner: making the cantools venv in {}", dir.display());
+    let st = Command::new("python3")
+        .args(["-m", "venv"])
+        .arg(dir)
+        .status()
+        .context("python3 -m venv")?;
+    if !st.success() {
+        bail!("python3 -m venv {} failed", dir.display());
+    }
+    let st = Command::new(dir.join("bin/pip"))
+        .args(["install", "--quiet", "cantools"])
+        .status()
+        .context("pip install cantools")?;
+    if !st.success() || !works(&py) {
+        bail!("pip install cantools failed");
+    }
+    Ok(std::path::absolute(&py)?)
 }

@@ -94,6 +94,9 @@ impl Gateway {
             self.trip(now_ns, Trip::new(Fault::ForeignCommander, sa, sa), out);
             return;
         }
+        if self.j1939_frame(now_ns, frame, out) {
+            return;
+        }
         let msg = match self.busmap.classify(frame) {
             Ok(m) => m,
             Err(DecodeError::NotExtended(_)) => {

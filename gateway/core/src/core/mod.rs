@@ -65,8 +65,11 @@ use crate::trajectory::Segment;
 use drivers::units::MS;
 
 mod events;
+mod j1939;
 mod modes;
 mod tick;
+
+pub use j1939::{GIT_COMMIT, PEERS, VERSION, dm1_of};
 
 use events::DropLog;
 pub use events::{DROP_RECORD_INTERVAL_NS, LinkOutcome};
@@ -134,6 +137,9 @@ pub struct Counters {
     pub can_rx_own_address: u64,
     /// Frames sent.
     pub can_tx: u64,
+    /// Frames not sent because our address claim did not hold (before it held, or after it
+    /// was lost): valve commands, TSC1, safe state, DM1, answers.
+    pub can_tx_unclaimed: u64,
     /// Datagrams accepted.
     pub link_accepted: u64,
     /// Datagrams dropped, by [`LinkDrop`] (tag, replayed, stale, malformed, disabled, out of
@@ -156,7 +162,7 @@ pub struct Counters {
 impl Counters {
     /// The counters as `(name, value)` rows: the log's `summary` metadata and the exit table.
     #[must_use]
-    pub const fn rows(&self) -> [(&'static str, u64); 21] {
+    pub const fn rows(&self) -> [(&'static str, u64); 22] {
         let c = self;
         [
             ("ticks", c.ticks),
@@ -167,6 +173,7 @@ impl Counters {
             ("can_rx_rejected", c.can_rx_rejected),
             ("can_rx_own_address", c.can_rx_own_address),
             ("can_tx", c.can_tx),
+            ("can_tx_unclaimed", c.can_tx_unclaimed),
             ("link_accepted", c.link_accepted),
             ("link_dropped_tag", c.link_dropped[0]),
             ("link_dropped_replayed", c.link_dropped[1]),
@@ -359,6 +366,7 @@ pub struct Gateway {
     command: CommandState,
     link: LinkState,
     task: TaskState,
+    j1939: j1939::J1939,
     counters: Counters,
 }
 
@@ -385,6 +393,7 @@ impl Gateway {
     ) -> Result<Self, GatewayError> {
         let busmap =
             BusMap::new(cfg.bus).map_err(|e| crate::error::ConfigError::Table(e.to_string()))?;
+        let j1939 = j1939::J1939::new(&cfg.bus)?;
         let mut law = law;
         let horizon = law.as_step().horizon();
         if !(1..=MAX_HORIZON).contains(&horizon) {
@@ -504,6 +513,7 @@ impl Gateway {
                 hold: Segment::hold(0, cfg.machine.start_pose_rad()),
                 results: Vec::with_capacity(drivers::link::MAX_WAYPOINTS),
             },
+            j1939,
             counters: Counters {
                 trips: u64::from(opts.restored_faults.bits().count_ones()),
                 ..Counters::default()
@@ -598,10 +608,15 @@ impl Gateway {
     }
 
     /// The safe-state frames (every section Block, TSC1 released) with the next TSC1
-    /// counter: what a shell sends on shutdown.
-    pub fn safe_state_frames(&mut self) -> [CanFrame; 4] {
+    /// counter: what a shell sends on shutdown. `None` while our address claim does not hold
+    /// (not yet, or lost): nothing may be sent from an address that is not ours, not even the
+    /// safe state; the valve drivers' command time-out blocks the sections then.
+    pub fn safe_state_frames(&mut self) -> Option<[CanFrame; 4]> {
+        if !self.address_claimed() {
+            return None;
+        }
         let c = self.command.tsc1.next_value();
-        self.busmap.safe_state(c)
+        Some(self.busmap.safe_state(c))
     }
 
     // ----- events -----

@@ -6,10 +6,13 @@ use super::*;
 impl Gateway {
     // ----- the tick -----
 
+    /// Every device alive and valid, our address held and every device's claim verified.
     pub(super) fn motion_allowed(&self, now_ns: u64) -> bool {
         self.supervisor
             .all_alive(now_ns, &self.estimator.snapshot(), self.valve_times())
             && self.last_estimate.all_valid()
+            && self.address_claimed()
+            && self.peers_verified()
     }
 
     pub(super) fn valve_times(&self) -> [Option<u64>; 3] {
@@ -191,6 +194,19 @@ impl Gateway {
     pub(super) fn reset_blocker(&self, now_ns: u64) -> Option<Fault> {
         if self.supervisor.bus_off() {
             return Some(Fault::BusOff);
+        }
+        // Nothing can be driven without our address, nor with a device not verified.
+        if !self.address_claimed() {
+            return Some(
+                if matches!(self.claim_state(), drivers::ClaimState::Lost { .. }) {
+                    Fault::AddressLost
+                } else {
+                    Fault::PeerMissing
+                },
+            );
+        }
+        if let Some(f) = self.peer_blocker() {
+            return Some(f);
         }
         let s = self.estimator.last_sample_ns();
         let to = |f| match f {

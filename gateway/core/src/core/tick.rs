@@ -68,6 +68,7 @@ impl Gateway {
         }
         self.counters.ticks += 1;
         self.log_restored_faults(now_ns, out);
+        self.j1939_tick(now_ns, out);
         if let Some(t) = self.supervisor.tick_started(now_ns) {
             self.trip(now_ns, t, out);
         }
@@ -88,6 +89,7 @@ impl Gateway {
         self.emit_frames(now_ns, sent.map(|c| (c.u, c.rpm)), out);
         self.command.u_sent = sent.map_or([0.0; 3], |c| c.u);
         self.record_tick(now_ns, &decision, sent, limited, out);
+        self.j1939_send(now_ns, out);
         self.telemetry(now_ns, out);
 
         let compute = self.clock.now_ns().saturating_sub(t_start);
@@ -448,7 +450,13 @@ impl Gateway {
             .any(|g| (g - rpm).abs() <= 1.0)
     }
 
+    /// Sends a frame from our address: only while the address claim holds (J1939-81). Every
+    /// frame but the claim's own goes through here.
     pub(super) fn send(&mut self, out: &mut Outputs, now_ns: u64, frame: CanFrame) {
+        if !self.address_claimed() {
+            self.counters.can_tx_unclaimed += 1;
+            return;
+        }
         if out.push_frame(0, frame) {
             self.counters.can_tx += 1;
             out.push_record(Record::CanTx(CanRecord {

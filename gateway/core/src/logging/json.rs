@@ -342,6 +342,26 @@ pub fn nmpc(out: &mut String, r: &NmpcRecord) {
     o.end();
 }
 
+/// A J1939 NAME as `0x` and 16 upper-case hex digits (the number as `candump` shows the
+/// claim's bytes reversed), without allocating.
+struct HexName([u8; 18]);
+
+impl HexName {
+    fn as_str(&self) -> &str {
+        core::str::from_utf8(&self.0).unwrap_or("")
+    }
+}
+
+fn hex_name(n: u64) -> HexName {
+    const D: &[u8; 16] = b"0123456789ABCDEF";
+    let mut b = [b'0'; 18];
+    b[1] = b'x';
+    for i in 0..16 {
+        b[17 - i] = D[((n >> (4 * i)) & 0xF) as usize];
+    }
+    HexName(b)
+}
+
 /// `/safety`.
 pub fn safety(out: &mut String, r: &SafetyRecord) {
     let mut o = Obj::new(out);
@@ -384,6 +404,33 @@ pub fn safety(out: &mut String, r: &SafetyRecord) {
             o.str("event", "mode_changed")
                 .str("from", from.name())
                 .str("to", to.name());
+        }
+        SafetyEvent::AddressLost { address, contender } => {
+            o.str("event", "address_lost")
+                .u64("address", u64::from(address))
+                .str("contender", hex_name(contender).as_str());
+        }
+        SafetyEvent::PeerName {
+            address,
+            expected,
+            found,
+        } => {
+            o.str("event", "peer_name")
+                .u64("address", u64::from(address))
+                .str("expected", hex_name(expected).as_str())
+                .str("found", hex_name(found).as_str());
+        }
+        SafetyEvent::PeerDtc {
+            address,
+            spn,
+            fmi,
+            occurrence,
+        } => {
+            o.str("event", "peer_dtc")
+                .u64("address", u64::from(address))
+                .u64("spn", u64::from(spn))
+                .u64("fmi", u64::from(fmi))
+                .u64("occurrence", u64::from(occurrence));
         }
     }
     o.faults(r.faults);

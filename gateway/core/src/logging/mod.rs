@@ -27,14 +27,18 @@ pub use metadata::{model_hash, start_metadata, summary_metadata};
 pub use writer::{LogGuard, LogOptions, LogSink, LogState, LogSummary, LogTarget, LogWriter};
 
 /// The git commit of the build, if known: `EXCAVATOR_GIT_COMMIT` from the environment
-/// (packaging sets it), else `git rev-parse HEAD` in the directory of the executable (a
-/// checkout), else `None`. Read at run time so a commit does not force a rebuild.
+/// (packaging sets it), else the commit captured at build time (`build.rs`, the one the J1939
+/// software identification reports), else `git rev-parse HEAD` in the directory of the
+/// executable (a checkout), else `None`.
 #[must_use]
 pub fn git_commit() -> Option<String> {
     if let Ok(c) = std::env::var("EXCAVATOR_GIT_COMMIT")
         && !c.trim().is_empty()
     {
         return Some(c.trim().to_string());
+    }
+    if crate::core::GIT_COMMIT != "unknown" {
+        return Some(crate::core::GIT_COMMIT.to_string());
     }
     let exe = std::env::current_exe().ok()?;
     let dir = exe.parent()?;

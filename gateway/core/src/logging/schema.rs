@@ -27,7 +27,10 @@ fn string(desc: &str) -> Value {
 
 fn faults() -> [(&'static str, Value); 2] {
     [
-        ("faults", int("latched fault bits, 64 wide (bit n = fault n; fault_names spells them out)")),
+        (
+            "faults",
+            int("latched fault bits, 64 wide (bit n = fault n; fault_names spells them out)"),
+        ),
         (
             "fault_names",
             json!({"type": "array", "items": {"type": "string"}, "description": "latched faults by name"}),
@@ -225,7 +228,7 @@ pub fn schema(name: &str) -> Option<Value> {
                     ("t_ns", int("time, ns")),
                     (
                         "event",
-                        json!({"type": "string", "enum": ["tripped", "reset_requested", "reset_rejected", "re_armed", "collect_halted", "collect_resumed", "request_refused", "mode_changed"]}),
+                        json!({"type": "string", "enum": ["tripped", "reset_requested", "reset_rejected", "re_armed", "collect_halted", "collect_resumed", "request_refused", "mode_changed", "address_lost", "peer_name", "peer_dtc"]}),
                     ),
                     ("fault", string("the check that tripped / blocks / halted")),
                     ("value", num_or_null("measured value, units of the check")),
@@ -234,6 +237,13 @@ pub fn schema(name: &str) -> Option<Value> {
                     ("current", string("mode kept")),
                     ("from", string("previous mode")),
                     ("to", string("new mode")),
+                    ("address", int("J1939 source address concerned (address_lost: ours; peer_name, peer_dtc: the device's)")),
+                    ("contender", string("address_lost: the NAME that took our address, 0x + 16 hex digits")),
+                    ("expected", string("peer_name: the NAME [bus.names] expects at the address")),
+                    ("found", string("peer_name: the NAME heard claiming it")),
+                    ("spn", int("peer_dtc: suspect parameter number")),
+                    ("fmi", int("peer_dtc: failure mode identifier")),
+                    ("occurrence", int("peer_dtc: occurrence count")),
                 ],
                 faults().into(),
             ]

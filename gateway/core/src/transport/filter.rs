@@ -5,7 +5,10 @@
 //! Constants are those of `<linux/can.h>` and `<linux/can/error.h>`.
 
 use drivers::BusMap;
+use drivers::claim::{PGN_ADDRESS_CLAIMED, PGN_REQUEST};
+use drivers::dm1::PGN_DM1;
 use drivers::engine::{PGN_EEC1, PGN_TSC1};
+use drivers::tp::{PGN_TP_CM, PGN_TP_DT};
 use drivers::valve::{MAX_SECTION, PGN_COMMAND_BASE, PGN_ESTIMATED_FLOW_BASE};
 
 /// `CAN_EFF_FLAG`: the id is 29 bits.
@@ -87,11 +90,14 @@ fn j1939(pgn: u32, source: u8) -> RawFilter {
 /// section, TSC1 to any destination, payload) that carries the gateway's source address.
 /// The socket does not receive its own frames (`CAN_RAW_RECV_OWN_MSGS` stays off, the
 /// kernel default, which [`super::socketcan`] sets explicitly), so one of those arriving is a
-/// second node commanding in our name: the core trips `foreign_commander`. Everything else on
-/// the bus (other ECUs) is dropped in the kernel, so it costs no wake-up. Every entry also
-/// requires `CAN_EFF_FLAG`.
+/// second node commanding in our name: the core trips `foreign_commander`. J1939 network
+/// management from any address to any destination (Address Claimed / Cannot Claim, PGN 60928,
+/// so contention and every device's claim are seen; Request, PGN 59904), and the DM1 of the
+/// valve driver and the engine with their BAM transport (TP.CM, TP.DT) pass too. Everything
+/// else on the bus (other ECUs) is dropped in the kernel, so it costs no wake-up. Every entry
+/// also requires `CAN_EFF_FLAG`.
 #[must_use]
-pub fn rx_filters(map: &BusMap) -> [RawFilter; 10] {
+pub fn rx_filters(map: &BusMap) -> [RawFilter; 18] {
     let c = map.config();
     let flow = |j: drivers::Joint| {
         j1939(
@@ -125,7 +131,32 @@ pub fn rx_filters(map: &BusMap) -> [RawFilter; 10] {
             mask: CAN_EFF_FLAG | (J1939_PGN_SA_MASK & !0xFF00),
         },
         j1939(c.payload.pgn, c.gateway_address),
+        // PDU1 network management: PF only (any destination, any source).
+        any_source_pdu1(PGN_ADDRESS_CLAIMED),
+        any_source_pdu1(PGN_REQUEST),
+        j1939(PGN_DM1, c.valves.source_address),
+        j1939(PGN_DM1, c.engine.source_address),
+        pdu1_from(PGN_TP_CM, c.valves.source_address),
+        pdu1_from(PGN_TP_DT, c.valves.source_address),
+        pdu1_from(PGN_TP_CM, c.engine.source_address),
+        pdu1_from(PGN_TP_DT, c.engine.source_address),
     ]
+}
+
+/// A PDU1 PGN (its PF, with DP/EDP) from any source to any destination.
+fn any_source_pdu1(pgn: u32) -> RawFilter {
+    RawFilter {
+        id: CAN_EFF_FLAG | (pgn << 8),
+        mask: CAN_EFF_FLAG | (J1939_PGN_SA_MASK & !0xFFFF),
+    }
+}
+
+/// A PDU1 PGN from `source` to any destination.
+fn pdu1_from(pgn: u32, source: u8) -> RawFilter {
+    RawFilter {
+        id: CAN_EFF_FLAG | (pgn << 8) | u32::from(source),
+        mask: CAN_EFF_FLAG | (J1939_PGN_SA_MASK & !0xFF00),
+    }
 }
 
 /// `true` if a frame with SocketCAN id word `id_word` passes `filters` (the kernel's rule).
@@ -359,14 +390,49 @@ mod tests {
             assert!(passes(&f, CAN_EFF_FLAG | fr.id()), "{fr:?}");
         }
         // The same PGNs from other addresses still do not wake the gateway, nor other PGNs
-        // from 0x27 (address claim is issue 16), nor valve commands beyond the command range.
+        // from 0x27, nor valve commands beyond the command range.
         assert!(!passes(&f, CAN_EFF_FLAG | 0x0CFE_3128));
         assert!(!passes(&f, CAN_EFF_FLAG | 0x0C00_0028));
-        assert!(!passes(&f, CAN_EFF_FLAG | 0x18EE_FF27));
+        assert!(!passes(&f, CAN_EFF_FLAG | 0x18FE_CA27));
         assert!(!passes(&f, CAN_EFF_FLAG | 0x0CFE_4027));
         assert!(!passes(&f, CAN_EFF_FLAG | 0x0CFE_2027));
         // A PDU1 frame whose PF is not 0 from 0x27 (PGN 0x0100 with a destination) does not pass.
         assert!(!passes(&f, CAN_EFF_FLAG | 0x0C01_0027));
+    }
+
+    // Issue 16: network management from anyone, DM1 and its BAM from the valve driver and
+    // the engine only.
+    #[test]
+    fn filters_pass_j1939_network_management_and_peer_diagnostics() {
+        let f = rx_filters(&map());
+        // Address Claimed from anyone (a contender for 0x27 included), to global or to us;
+        // Cannot Claim from 254; a Request for 60928 from 254 to global, one to us.
+        for id in [
+            0x18EE_FF27,
+            0x18EE_FF80,
+            0x18EE_FFF9,
+            0x18EE_27F9,
+            0x18EE_FFFE,
+            0x18EA_FFFE,
+            0x18EA_27F9,
+        ] {
+            assert!(passes(&f, CAN_EFF_FLAG | id), "{id:#x}");
+        }
+        // DM1 single frame and BAM (TP.CM / TP.DT to global) from 0x80 and 0x00.
+        for id in [
+            0x18FE_CA80,
+            0x18FE_CA00,
+            0x1CEC_FF80,
+            0x1CEB_FF80,
+            0x1CEC_FF00,
+            0x1CEB_FF00,
+        ] {
+            assert!(passes(&f, CAN_EFF_FLAG | id), "{id:#x}");
+        }
+        // Not: DM1 or BAM from an ECU the gateway does not read, another PDU1 PGN from anyone.
+        for id in [0x18FE_CAE2, 0x1CEC_FFE2, 0x1CEB_FF42, 0x18EF_FF42] {
+            assert!(!passes(&f, CAN_EFF_FLAG | id), "{id:#x}");
+        }
     }
 
     #[test]

@@ -211,12 +211,26 @@ pub fn assert_safe_from(
                 assert_eq!(t1.override_mode, OverrideMode::Disabled, "{t}: {f:?}");
             }
             BusMessage::Payload(_) => {}
+            // Network management and diagnostics go on in the safe state: our DM1 (now
+            // carrying the fault), its BAM, answers to requests.
+            BusMessage::Foreign(_) if is_j1939_nm(&f) => {}
             other => panic!("unexpected frame {other:?}"),
         }
     }
     assert!(valves >= 3);
     assert!(tsc1 <= release, "{tsc1} TSC1 frames after the trip");
     tsc1
+}
+
+/// A network-management, diagnostics or transport frame (address claim, request,
+/// acknowledgment, DM1, TP.CM, TP.DT, identification).
+pub fn is_j1939_nm(f: &CanFrame) -> bool {
+    drivers::J1939Id::from_frame(f).is_ok_and(|id| {
+        matches!(
+            id.pgn(),
+            0xEE00 | 0xEA00 | 0xE800 | 0xFECA | 0xEC00 | 0xEB00 | 0xFEDA | 0xFEEB
+        )
+    })
 }
 
 /// A law that commands constant valves at a gear.
