@@ -429,10 +429,8 @@ impl Gateway {
             let p = self.j1939.peers[i];
             let sa = f64::from(p.address);
             match p.heard {
-                Some(n) if n != p.expected => {
-                    if !self.latch.faults().contains(Fault::PeerName) {
-                        self.trip(now_ns, Trip::new(Fault::PeerName, sa, sa), out);
-                    }
+                Some(n) if n != p.expected && !self.latch.faults().contains(Fault::PeerName) => {
+                    self.trip(now_ns, Trip::new(Fault::PeerName, sa, sa), out);
                 }
                 None if late && !self.latch.faults().contains(Fault::PeerMissing) => {
                     self.trip(now_ns, Trip::new(Fault::PeerMissing, sa, sa), out);
