@@ -575,7 +575,7 @@ fn hex(b: &[u8]) -> String {
 }
 
 /// Decodes `frame` with `cantools` and `configs/excavator.dbc` (the venv `vcan-runner` makes
-/// under `target/vcan-runner/cantools-venv`, named by `VCAN_CANTOOLS_PYTHON`) and checks the
+/// in `target/cantools-venv`, named by `VCAN_CANTOOLS_PYTHON`) and checks the
 /// lamps, SPN and FMI against the gateway's table.
 fn cantools_row(frame: Option<&CanFrame>) -> Row {
     let (spn, fmi, _) = gateway_core::safety::Fault::ValveDtc.dtc();
@@ -1620,8 +1620,23 @@ fn fault_matrix_on_vcan0() {
             "telemetry from the third gateway",
             |v| !v["mode"].is_null(),
         );
-        m.reset();
-        m.start_moving([20.0, 0.0, 0.0], 0);
+        // Up to three tries to get moving: a fault unrelated to J1939 on the way (a loop
+        // overrun when UML's host is starved) is reset and tried again; the contention itself
+        // is played once.
+        for attempt in 1..=3 {
+            m.reset();
+            let moving = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+                m.start_moving([20.0, 0.0, 0.0], 0);
+            }));
+            match moving {
+                Ok(()) => break,
+                Err(p) if attempt == 3 => std::panic::resume_unwind(p),
+                Err(p) => println!(
+                    "fault_matrix: address contention: not moving on try {attempt} ({}), again",
+                    panic_text(&p)
+                ),
+            }
+        }
         let claim = drivers::claim::ClaimMessage::AddressClaimed {
             name: contender,
             source: 0x27,

@@ -99,9 +99,10 @@ fn main() -> Result<()> {
         unsafe { std::env::set_var("VCAN_REPORT", abs) };
     }
 
-    // cantools for the fault matrix's DM1 decode: a venv under target/ made once (pip from
+    // cantools for the fault matrix's DM1 decode: a venv in target/cantools-venv (not under
+    // target/vcan-runner, which every run clears) made once (pip from
     // the package registry, on the host: UML has no network), reused after.
-    match cantools_venv(&target_dir.join("vcan-runner/cantools-venv")) {
+    match cantools_venv(&target_dir.join("cantools-venv")) {
         Ok(py) => unsafe { std::env::set_var("VCAN_CANTOOLS_PYTHON", py) },
         Err(e) => println!(
             "vcan-runner: no cantools venv ({e:#}); the fault matrix's cantools row will fail"

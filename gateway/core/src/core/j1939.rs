@@ -233,6 +233,9 @@ impl Gateway {
             self.send_nm(out, now_ns, f);
         }
         self.claim_changed(now_ns, out);
+        let from_dm1_peer = DM1_PEERS
+            .iter()
+            .any(|(i, _)| self.j1939.peers[*i].address == id.source());
         match id.pgn() {
             PGN_ADDRESS_CLAIMED => {
                 if let Ok(m) = ClaimMessage::decode(frame) {
@@ -247,9 +250,6 @@ impl Gateway {
                 true
             }
             PGN_TP_CM | PGN_TP_DT => {
-                let from_dm1_peer = DM1_PEERS
-                    .iter()
-                    .any(|(i, _)| self.j1939.peers[*i].address == id.source());
                 if from_dm1_peer
                     && let Some(r) = self.j1939.bam_rx.handle(now_ns, frame)
                     && r.pgn == PGN_DM1
@@ -262,13 +262,16 @@ impl Gateway {
                 }
                 true
             }
-            PGN_DM1 => {
+            // Only the valve driver's and the engine's DM1 concern us (a malformed one of
+            // theirs is counted; other nodes' are not ours to judge).
+            PGN_DM1 if from_dm1_peer => {
                 match Dm1::decode(frame) {
                     Ok((sa, dm1)) => self.peer_dm1(now_ns, sa, &dm1, out),
                     Err(_) => self.counters.can_rx_malformed += 1,
                 }
                 true
             }
+            PGN_DM1 => true,
             _ => false,
         }
     }
