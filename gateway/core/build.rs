@@ -23,6 +23,19 @@ fn git(args: &[&str]) -> Option<String> {
     Some(s.trim().to_owned())
 }
 
+/// `true` when the git work tree around us is this workspace's own (a tarball unpacked inside
+/// some other repository must not report that repository's commit).
+fn own_checkout() -> bool {
+    let workspace = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../..");
+    let top = git(&["rev-parse", "--show-toplevel"]);
+    match (top, workspace.canonicalize()) {
+        (Some(t), Ok(w)) => std::path::Path::new(&t)
+            .canonicalize()
+            .is_ok_and(|t| t == w),
+        _ => false,
+    }
+}
+
 /// Printable ASCII without `*` (the J1939 identification field delimiter), at most 40 bytes.
 fn clean(s: &str) -> String {
     s.chars()
@@ -35,7 +48,8 @@ fn main() {
     println!("cargo:rerun-if-env-changed=EXCAVATOR_GIT_COMMIT");
     let commit = if let Ok(c) = std::env::var("EXCAVATOR_GIT_COMMIT") {
         clean(&c)
-    } else if let Some(head) = git(&["rev-parse", "--short=12", "HEAD"]) {
+    } else if let Some(head) = git(&["rev-parse", "--short=12", "HEAD"]).filter(|_| own_checkout())
+    {
         // Rebuild when HEAD moves (a commit, a checkout) or the index changes (dirty state).
         for p in ["HEAD", "index", "packed-refs"] {
             if let Some(path) = git(&["rev-parse", "--git-path", p]) {

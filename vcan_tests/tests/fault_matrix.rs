@@ -1290,27 +1290,8 @@ fn fault_matrix_on_vcan0() {
         &mut |_| {},
     );
 
-    // --- a second node on the bus commanding in our name -------------------------------------
-    m.fault(
-        "a second node sends one boom valve command with the gateway's source address",
-        "no second node commanding in our name (bus.gateway_address on a command PGN)",
-        [20.0, 0.0, 0.0],
-        0,
-        &["foreign_commander"],
-        tick,
-        Evidence::Injected,
-        &mut |m| {
-            let cmd =
-                drivers::valve::ValveCommand::from_u(0.5, drivers::valve::FailSafeMode::Block);
-            let f = m.bus.encode_valve_command(drivers::Joint::Boom, &cmd);
-            let t = unix_us();
-            send_frame(&m.can, &f);
-            t
-        },
-        &mut |_| {},
-    );
-
-    // --- a DM1 from the valve driver (issue 16) ---------------------------------------------
+    // --- a DM1 from the valve driver (issue 16; not last before the kill -9, whose log loses
+    // what the writer had not flushed) ---------------------------------------------
     let t_dm1 = std::cell::Cell::new(0.0f64);
     m.fault(
         "the valve driver reports a DTC in its DM1 (plant: `valves dm1 spn=520300 fmi=3`)",
@@ -1380,6 +1361,26 @@ fn fault_matrix_on_vcan0() {
         dm1_row.pass, dm1_row.observed
     );
     m.rows.push(dm1_row);
+
+    // --- a second node on the bus commanding in our name -------------------------------------
+    m.fault(
+        "a second node sends one boom valve command with the gateway's source address",
+        "no second node commanding in our name (bus.gateway_address on a command PGN)",
+        [20.0, 0.0, 0.0],
+        0,
+        &["foreign_commander"],
+        tick,
+        Evidence::Injected,
+        &mut |m| {
+            let cmd =
+                drivers::valve::ValveCommand::from_u(0.5, drivers::valve::FailSafeMode::Block);
+            let f = m.bus.encode_valve_command(drivers::Joint::Boom, &cmd);
+            let t = unix_us();
+            send_frame(&m.can, &f);
+            t
+        },
+        &mut |_| {},
+    );
 
     // --- kill -9 while moving: the plant's valve driver blocks on its own ------------------
     let mut kill_row = Row {
