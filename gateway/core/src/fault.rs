@@ -1,4 +1,9 @@
-//! [`Fault`]: every check of the supervisor, one bit each in [`FaultSet`].
+//! [`Fault`]: every check of the supervisor, one bit each in [`FaultSet`] (a `u64`: bits
+//! 0..=31 are the original checks, 32 on the J1939 network-management and diagnostics ones;
+//! telemetry, the logs and the state file carry all 64 bits).
+
+/// SPN of bit 0 in the gateway's DM1 ([`Fault::dtc`]): 0x7F100, proprietary range.
+pub const SPN_BASE: u32 = 520_448;
 
 /// One supervisor check. The discriminant is the bit in [`FaultSet`] and in telemetry.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
@@ -85,11 +90,30 @@ pub enum Fault {
     /// buffer timeout, 100 ms by default), not a dead sensor. Named apart from the
     /// `*_sensor_timeout` faults so the fix (a shorter `-t`) is plain.
     BatchedArrival = 32,
+    /// A NAME of higher priority claimed the gateway's source address (J1939-81 contention):
+    /// the gateway gave the address up at once, sent Cannot Claim from 254 and sends nothing
+    /// more, not even the safe state (the valve drivers' own command time-out blocks the
+    /// sections). The `/safety` record `address_lost` names the contender's NAME. Only a
+    /// restart claims again.
+    AddressLost = 33,
+    /// A device the gateway listens to or commands claimed its address with a NAME other than
+    /// `[bus.names]` expects (another device at that address). The `/safety` record
+    /// `peer_name` names the address, the expected and the found NAME.
+    PeerName = 34,
+    /// A device the gateway listens to or commands had not claimed its address
+    /// `bus.names.claim_timeout_ms` after start (nor answered the gateway's Request for
+    /// Address Claimed); or the gateway's own claim had not held by then.
+    PeerMissing = 35,
+    /// The valve driver reports an active DTC in its DM1 (single frame or BAM). The trip's
+    /// value is the SPN, its limit the FMI; a `/safety` `peer_dtc` record per code.
+    ValveDtc = 36,
+    /// The engine ECU reports an active DTC in its DM1. Value SPN, limit FMI, as above.
+    EngineDtc = 37,
 }
 
 impl Fault {
     /// Every fault, in bit order.
-    pub const ALL: [Fault; 33] = [
+    pub const ALL: [Fault; 38] = [
         Self::BoomSensorTimeout,
         Self::ArmSensorTimeout,
         Self::SwingSensorTimeout,
@@ -123,6 +147,11 @@ impl Fault {
         Self::UncleanShutdown,
         Self::StateFile,
         Self::BatchedArrival,
+        Self::AddressLost,
+        Self::PeerName,
+        Self::PeerMissing,
+        Self::ValveDtc,
+        Self::EngineDtc,
     ];
 
     /// Its bit in [`FaultSet::bits`].
@@ -168,7 +197,65 @@ impl Fault {
             Self::UncleanShutdown => "unclean_shutdown",
             Self::StateFile => "state_file",
             Self::BatchedArrival => "batched_arrival",
+            Self::AddressLost => "address_lost",
+            Self::PeerName => "peer_name",
+            Self::PeerMissing => "peer_missing",
+            Self::ValveDtc => "valve_dtc",
+            Self::EngineDtc => "engine_dtc",
         }
+    }
+
+    /// The DTC the gateway's DM1 reports this fault as: `(SPN, FMI, red stop lamp)`. Every
+    /// fault also lights the amber warning lamp. The SPN is `SPN_BASE + bit`, in J1939's
+    /// proprietary range (the plant's valve-driver codes use 520192 + section). FMIs
+    /// (J1939-73): 2 data erratic or incorrect, 7 mechanical system not responding, 9
+    /// abnormal update rate, 12 bad intelligent device, 13 out of calibration, 14 special
+    /// instructions, 19 received network data in error, 31 condition exists. Red stop: the
+    /// machine itself is suspect (hydraulics not following, someone else commanding, a
+    /// device's own fault). The table is in docs/contracts.md and docs/j1939.md.
+    #[must_use]
+    pub const fn dtc(self) -> (u32, u8, bool) {
+        let fmi = match self {
+            Self::BoomSensorTimeout
+            | Self::ArmSensorTimeout
+            | Self::SwingSensorTimeout
+            | Self::EngineTimeout
+            | Self::ValveFeedbackTimeout
+            | Self::CommandStale
+            | Self::LinkLoss
+            | Self::PeerMissing
+            | Self::BatchedArrival => 9,
+            Self::BoomSensorInvalid
+            | Self::ArmSensorInvalid
+            | Self::SwingSensorInvalid
+            | Self::BoomSensorRange
+            | Self::ArmSensorRange
+            | Self::BoomSensorRate
+            | Self::ArmSensorRate
+            | Self::SwingSensorRate
+            | Self::RollMismatch
+            | Self::SwingSpeedMismatch
+            | Self::FrozenReading => 2,
+            Self::NoResponse | Self::ValveMismatch | Self::ResetTimeout => 7,
+            Self::JointLimit | Self::Workspace => 14,
+            Self::LoopOverrun
+            | Self::ControllerFault
+            | Self::BusOff
+            | Self::LogFailure
+            | Self::StateFile => 12,
+            Self::LinkRejects | Self::LinkFlood | Self::ForeignCommander => 19,
+            Self::PeerName => 13,
+            Self::UncleanShutdown | Self::AddressLost | Self::ValveDtc | Self::EngineDtc => 31,
+        };
+        let red = matches!(
+            self,
+            Self::NoResponse
+                | Self::ValveMismatch
+                | Self::ForeignCommander
+                | Self::ValveDtc
+                | Self::EngineDtc
+        );
+        (SPN_BASE + self as u32, fmi, red)
     }
 
     /// The fault named `name` ([`Fault::name`]), if any.
@@ -206,6 +293,19 @@ impl FaultSet {
     #[must_use]
     pub const fn bits(self) -> u64 {
         self.0
+    }
+
+    /// The set with exactly `bits`; bits without a [`Fault`] are dropped (a newer peer's
+    /// telemetry or log read by an older build).
+    #[must_use]
+    pub const fn from_bits(bits: u64) -> Self {
+        let mut known = 0u64;
+        let mut i = 0;
+        while i < Fault::ALL.len() {
+            known |= Fault::ALL[i].bit();
+            i += 1;
+        }
+        Self(bits & known)
     }
 
     /// `true` if none.
@@ -264,5 +364,40 @@ mod tests {
             assert_eq!(Fault::from_name(f.name()), Some(f));
         }
         assert_eq!(Fault::from_name("no_such_fault"), None);
+    }
+
+    /// The Fault → DTC table in docs/contracts.md is this code's (one row per fault, exactly).
+    #[test]
+    fn the_dtc_table_in_the_contracts_is_the_code() {
+        let doc = std::fs::read_to_string(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/../../docs/contracts.md"
+        ))
+        .unwrap();
+        let fmi_text = |f: u8| match f {
+            2 => "data erratic or incorrect",
+            7 => "mechanical system not responding",
+            9 => "abnormal update rate",
+            12 => "bad intelligent device",
+            13 => "out of calibration",
+            14 => "special instructions",
+            19 => "received network data in error",
+            31 => "condition exists",
+            _ => "?",
+        };
+        let mut spns = std::collections::BTreeSet::new();
+        for f in Fault::ALL {
+            let (spn, fmi, red) = f.dtc();
+            assert!(spns.insert(spn), "SPN {spn} twice");
+            assert!((520_192..=524_287).contains(&spn), "proprietary range");
+            let row = format!(
+                "| `{}` ({}) | {spn} | {fmi} ({}) | amber{} |",
+                f.name(),
+                f as u8,
+                fmi_text(fmi),
+                if red { " + red stop" } else { "" }
+            );
+            assert!(doc.contains(&row), "docs/contracts.md lacks the row {row}");
+        }
     }
 }
