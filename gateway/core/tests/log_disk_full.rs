@@ -198,6 +198,48 @@ fn the_free_space_guard_closes_the_log_cleanly_before_the_disk_fills() {
     assert!(r.finished(), "summary section and footer written");
 }
 
+/// A stalled host delivers the core's trip record after the 200 ms grace: the file stays open
+/// for `/safety` until it is in (at most `STOP_GRACE_MAX`), so the log still says why it
+/// stopped (the vcan fault matrix's disk-full row missed it once under User-Mode Linux).
+#[test]
+fn a_late_trip_record_still_reaches_the_stopped_log() {
+    let disk = TinyDisk::new(16 << 20);
+    let probe = disk.clone();
+    let guard = LogGuard {
+        min_free_bytes: 4 << 20,
+        free_bytes: Box::new(move || Some(probe.free())),
+    };
+    let w = LogWriter::create_on(opts("late"), Box::new(disk.file()), guard).unwrap();
+    let (n, s) = feed_until_stopped(&w, 2_000_000);
+    assert_eq!(s, LogState::LowSpace, "after {n} records");
+    std::thread::sleep(std::time::Duration::from_millis(600));
+    let sink = w.sink();
+    sink.log_blocking(&Record::Safety(SafetyRecord {
+        t_ns: (n + 1) * 20 * MS,
+        event: SafetyEvent::Tripped {
+            fault: Fault::LogFailure,
+            value: LogState::LowSpace.code(),
+            limit: 0.0,
+        },
+        faults: Fault::LogFailure.bit(),
+    }));
+    std::thread::sleep(std::time::Duration::from_millis(400));
+    let summary = w.finish(Vec::new()).unwrap();
+    assert_eq!(summary.state, Some(LogState::LowSpace), "{summary:?}");
+    let mut r = read_back(&disk, "late");
+    let mut safety = 0;
+    while let Some(m) = r.next_message() {
+        if m.unwrap().topic == "/safety" {
+            safety += 1;
+        }
+    }
+    assert_eq!(
+        safety, 1,
+        "the trip record sent 600 ms after the guard fired"
+    );
+    assert!(r.finished(), "summary section and footer written");
+}
+
 #[test]
 fn a_stopped_log_latches_log_failure_and_a_reset_does_not_bring_motion_back() {
     let cfg = demo_cfg();

@@ -15,8 +15,8 @@
 //! ([`LogGuard`], `logging.min_free_mb`, checked with `statvfs` every
 //! [`SPACE_CHECK_RECORDS`] records and at every chunk close) marks it
 //! [`LogState::LowSpace`] *before* the disk is full (with [`GUARD_MARGIN_BYTES`] for what is
-//! still buffered), writes only the `/safety` records of the next [`STOP_GRACE`] (the core's
-//! trip record), a `log_stopped` metadata
+//! still buffered), writes only the `/safety` records of the next [`STOP_GRACE`] (longer until the core's
+//! trip record is in, at most [`STOP_GRACE_MAX`]), a `log_stopped` metadata
 //! record, and the summary section, so the file stays complete and indexed. The shell reports
 //! either state to the core, which latches `log_failure` (see the safety module).
 
@@ -59,6 +59,12 @@ pub const GUARD_MARGIN_BYTES: u64 = CHUNK_SIZE_BYTES + (1 << 20);
 /// After the guard fires, `/safety` records (only) are still written for this long (so the
 /// core's trip record reaches the file), then the file is closed.
 pub const STOP_GRACE: Duration = Duration::from_millis(200);
+
+/// … or longer, until a `/safety` record with `log_failure` latched has been written, but no
+/// longer than this: a stalled host (User-Mode Linux under load stalls for 100-200 ms) can
+/// deliver the core's trip record after [`STOP_GRACE`], and the log must still say why it
+/// stopped.
+pub const STOP_GRACE_MAX: Duration = Duration::from_secs(2);
 
 /// Health of the writer, shared with the producers.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -353,6 +359,8 @@ struct Worker {
     state: Arc<AtomicU8>,
     guard: LogGuard,
     since_check: u32,
+    /// A `/safety` record with `log_failure` latched was written after the guard fired.
+    trip_logged: bool,
     /// The guard fired at this instant; the file closes [`STOP_GRACE`] later.
     stopping: Option<(Instant, u64)>,
     /// The guard closed the file.
@@ -410,13 +418,24 @@ impl Worker {
         }
     }
 
+    /// How long the file may still stay open after the guard fired at `since`: at least
+    /// [`STOP_GRACE`], and until the trip record is in, at most [`STOP_GRACE_MAX`].
+    fn stop_wait(&self, since: Instant) -> Duration {
+        let grace = STOP_GRACE.saturating_sub(since.elapsed());
+        if self.trip_logged {
+            grace
+        } else {
+            STOP_GRACE_MAX.saturating_sub(since.elapsed())
+        }
+    }
+
     /// Closes the file cleanly once the grace period after the guard fired has passed (or at
     /// once with `now`): a `log_stopped` metadata record, then the summary section.
     fn close_if_due(&mut self, now: bool) {
         let Some((since, free)) = self.stopping else {
             return;
         };
-        if self.closed || !(now || since.elapsed() >= STOP_GRACE) {
+        if self.closed || !(now || self.stop_wait(since).is_zero()) {
             return;
         }
         self.closed = true;
@@ -476,6 +495,12 @@ impl Worker {
         };
         match self.w.write_to_known_channel(&header, self.buf.as_bytes()) {
             Ok(()) => {
+                if let Record::Safety(x) = r
+                    && self.stopping.is_some()
+                    && x.faults & crate::fault::Fault::LogFailure.bit() != 0
+                {
+                    self.trip_logged = true;
+                }
                 let topic = self.ch.topics.get(&channel_id).cloned().unwrap_or_default();
                 *self.summary.messages.entry(topic).or_insert(0) += 1;
             }
@@ -505,9 +530,7 @@ impl Worker {
                 period.saturating_sub(t.elapsed())
             });
             let timeout = match self.stopping {
-                Some((since, _)) if !self.closed => {
-                    timeout.min(STOP_GRACE.saturating_sub(since.elapsed()))
-                }
+                Some((since, _)) if !self.closed => timeout.min(self.stop_wait(since)),
                 _ => timeout,
             };
             self.close_if_due(false);
@@ -660,6 +683,7 @@ impl LogWriter {
             guard,
             since_check: 0,
             stopping: None,
+            trip_logged: false,
             closed: false,
         };
         let period = Duration::from_millis(u64::from(opts.chunk_period_ms.clamp(1, 1000)));
