@@ -143,28 +143,40 @@ fn enospc_is_a_visible_write_failure_not_a_silent_stop() {
     assert!(e.contains("write") || e.contains("flush"), "{e}");
 }
 
-#[test]
-fn the_free_space_guard_closes_the_log_cleanly_before_the_disk_fills() {
+/// A writer on a 16 MiB disk with a 4 MiB guard, fed until the guard fired; the disk, the
+/// writer and the records fed.
+fn stopped_log(name: &str) -> (TinyDisk, LogWriter, u64) {
     let disk = TinyDisk::new(16 << 20);
     let probe = disk.clone();
     let guard = LogGuard {
         min_free_bytes: 4 << 20,
         free_bytes: Box::new(move || Some(probe.free())),
     };
-    let w = LogWriter::create_on(opts("guard"), Box::new(disk.file()), guard).unwrap();
+    let w = LogWriter::create_on(opts(name), Box::new(disk.file()), guard).unwrap();
     let (n, s) = feed_until_stopped(&w, 2_000_000);
     assert_eq!(s, LogState::LowSpace, "after {n} records");
-    // The core's trip record, sent within the grace period, still reaches /safety.
-    let sink = w.sink();
-    sink.log_blocking(&Record::Safety(SafetyRecord {
-        t_ns: (n + 1) * 20 * MS,
+    (disk, w, n)
+}
+
+/// The core's `log_failure` trip record at tick `k`.
+fn log_failure_trip(k: u64) -> Record {
+    Record::Safety(SafetyRecord {
+        t_ns: k * 20 * MS,
         event: SafetyEvent::Tripped {
             fault: Fault::LogFailure,
             value: LogState::LowSpace.code(),
             limit: 0.0,
         },
         faults: Fault::LogFailure.bit(),
-    }));
+    })
+}
+
+#[test]
+fn the_free_space_guard_closes_the_log_cleanly_before_the_disk_fills() {
+    let (disk, w, n) = stopped_log("guard");
+    // The core's trip record, sent within the grace period, still reaches /safety.
+    let sink = w.sink();
+    sink.log_blocking(&log_failure_trip(n + 1));
     std::thread::sleep(std::time::Duration::from_millis(400));
     // Anything after the close is counted, not written.
     for k in 0..1000 {
@@ -203,26 +215,10 @@ fn the_free_space_guard_closes_the_log_cleanly_before_the_disk_fills() {
 /// stopped (the vcan fault matrix's disk-full row missed it once under User-Mode Linux).
 #[test]
 fn a_late_trip_record_still_reaches_the_stopped_log() {
-    let disk = TinyDisk::new(16 << 20);
-    let probe = disk.clone();
-    let guard = LogGuard {
-        min_free_bytes: 4 << 20,
-        free_bytes: Box::new(move || Some(probe.free())),
-    };
-    let w = LogWriter::create_on(opts("late"), Box::new(disk.file()), guard).unwrap();
-    let (n, s) = feed_until_stopped(&w, 2_000_000);
-    assert_eq!(s, LogState::LowSpace, "after {n} records");
+    let (disk, w, n) = stopped_log("late");
     std::thread::sleep(std::time::Duration::from_millis(600));
     let sink = w.sink();
-    sink.log_blocking(&Record::Safety(SafetyRecord {
-        t_ns: (n + 1) * 20 * MS,
-        event: SafetyEvent::Tripped {
-            fault: Fault::LogFailure,
-            value: LogState::LowSpace.code(),
-            limit: 0.0,
-        },
-        faults: Fault::LogFailure.bit(),
-    }));
+    sink.log_blocking(&log_failure_trip(n + 1));
     std::thread::sleep(std::time::Duration::from_millis(400));
     let summary = w.finish(Vec::new()).unwrap();
     assert_eq!(summary.state, Some(LogState::LowSpace), "{summary:?}");
