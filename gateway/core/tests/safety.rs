@@ -436,6 +436,129 @@ fn a_stuck_sensor_that_still_shows_noise_is_caught_by_the_motion_check() {
     );
 }
 
+/// Holds `first` for `switch_after` steps, then `then` (valves), at medium gear.
+struct SwitchLaw {
+    first: [f64; 3],
+    then: [f64; 3],
+    switch_after: u32,
+    steps: u32,
+    rpm: f64,
+}
+
+impl gateway_core::control::ControlStep for SwitchLaw {
+    fn horizon(&self) -> usize {
+        1
+    }
+    fn start_task(&mut self) {}
+    fn observe(
+        &mut self,
+        _: &gateway_core::control::ControlInput<'_>,
+    ) -> Result<(), gateway_core::control::ControlError> {
+        Ok(())
+    }
+    fn step(
+        &mut self,
+        _: &gateway_core::control::ControlInput<'_>,
+        out: &mut gateway_core::control::ControlOutput,
+    ) -> Result<(), gateway_core::control::ControlError> {
+        self.steps += 1;
+        out.u = if self.steps > self.switch_after {
+            self.then
+        } else {
+            self.first
+        };
+        out.engine_rpm = self.rpm;
+        out.converged = true;
+        Ok(())
+    }
+}
+
+#[test]
+fn a_house_braked_by_a_reversed_valve_is_not_a_frozen_sensor() {
+    // The NMPC's way of stopping the house (issue 12): the swing valve reversed while the
+    // house still turns the other way at speed. The house needs most of a second to stop, and
+    // around the turning point the encoder's range over a window is small: the motion check
+    // must start its lower bound from the house's speed against the command, not from rest.
+    let cfg = demo_cfg();
+    let law = ControlLaw::Custom(Box::new(SwitchLaw {
+        first: [0.6, 0.0, 0.0],
+        then: [-0.35, 0.0, 0.0],
+        switch_after: 100,
+        steps: 0,
+        rpm: cfg.machine.gears_rpm[0],
+    }));
+    let mut sim = sim_with(&cfg, law, false, 1.0);
+    let mut log = Log::default();
+    start_moving(&mut sim, 1.9, &mut log);
+    let qd_before = sim.gateway().estimate().qd[0];
+    assert!(
+        qd_before > 0.2,
+        "house at {qd_before} rad/s before the reversal"
+    );
+    let mut min_qd = f64::MAX;
+    for _ in 0..200 {
+        sim.run_for(0.02, &mut log.sink());
+        min_qd = min_qd.min(sim.gateway().estimate().qd[0]);
+    }
+    assert_eq!(first_trip(&log), None, "{:?}", sim.gateway().first_trip());
+    assert_eq!(sim.gateway().mode(), Mode::Run);
+    // It did brake through zero and swing back.
+    assert!(min_qd < -0.05, "slowest {min_qd} rad/s");
+}
+
+#[test]
+fn a_swing_encoder_that_freezes_while_the_house_is_braked_is_still_caught() {
+    // The other side of the test above: the encoder hangs at the reversal, repeating its last
+    // frame. Its speed field then contradicts its position at once (above
+    // `swing_speed_mismatch_deg_s`); the motion check's own bound is the delay, the time the
+    // lower bound needs to stop the house (at most `speed_fraction · v_max / accel`) and
+    // the judging timeout.
+    let cfg = demo_cfg();
+    let m = map(&cfg);
+    let r = &cfg.safety.response;
+    let v_bound = r.speed_fraction * cfg.machine.max_speed_deg_s[0];
+    let bound_ms = u64::from(r.delay_ms)
+        + (1e3 * v_bound / r.accel_deg_s2[0]).ceil() as u64
+        + u64::from(r.timeout_ms)
+        + u64::from(cfg.sensors.velocity_window_ms)
+        + 40;
+    let law = ControlLaw::Custom(Box::new(SwitchLaw {
+        first: [0.6, 0.0, 0.0],
+        then: [-0.35, 0.0, 0.0],
+        switch_after: 96,
+        steps: 0,
+        rpm: cfg.machine.gears_rpm[0],
+    }));
+    let mut sim = sim_with(&cfg, law, false, 1.0);
+    let mut log = Log::default();
+    start_moving(&mut sim, 1.9, &mut log);
+    let t_inject = sim.now_ns();
+    let c2 = cfg.clone();
+    let frozen = std::cell::Cell::new(None);
+    sim.set_rx_filter(Some(edit_swing(m, &c2, move |a, v, st| {
+        let f = frozen.get().unwrap_or((a, v));
+        frozen.set(Some(f));
+        (f.0, f.1, st)
+    })));
+    sim.run_until(bound_ms as f64 * 1e-3 + 0.1, &mut log.sink(), |s| {
+        s.gateway().mode() == Mode::Faulted
+    });
+    let (t_trip, fault) = first_trip(&log).expect("the frozen encoder was not caught");
+    assert!(
+        matches!(
+            fault,
+            Fault::SwingSpeedMismatch | Fault::NoResponse | Fault::FrozenReading
+        ),
+        "{fault:?}"
+    );
+    let ms = (t_trip - t_inject) / MS;
+    assert!(ms <= bound_ms, "{fault:?} after {ms} ms (bound {bound_ms})");
+    println!(
+        "{{\"fault\":\"{}\",\"reaction_ms\":{ms},\"bound_ms\":{bound_ms}}}",
+        fault.name()
+    );
+}
+
 #[test]
 fn valve_feedback_contradicting_the_command() {
     // Boom commanded still; its driver reports 50 % extend flow.

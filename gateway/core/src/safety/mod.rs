@@ -447,7 +447,7 @@ impl Supervisor {
         identical: [u32; 3],
     ) -> Option<Trip> {
         self.response
-            .check(now_ns, e.q, e.valid, u_sent, fb, identical)
+            .check(now_ns, e.q, e.qd, e.valid, u_sent, fb, identical)
     }
 
     /// Valve driver feedback against the command sent: an error state trips at once; a flow

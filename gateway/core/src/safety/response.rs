@@ -13,6 +13,13 @@
 //!   at least `min_judge_deg` is; the estimate's range over the window must reach `min_ratio`
 //!   of the expectation. So the reaction time follows from the expected speed: at a
 //!   steady 5 °/s, 0.5° is expected after 100 ms.
+//!   A joint still moving against the command when the check arms (the house braked by a
+//!   reversed swing valve) must first stop: the bound starts from that speed, negative, so
+//!   nothing is expected until it has built up past zero at `accel_deg_s2`. The speed taken
+//!   is capped at the joint's bound `speed_fraction · v_max`, so a wild estimate delays the
+//!   judgement by at most `speed_fraction · v_max / accel_deg_s2` (swing 1.2 s, boom 0.2 s,
+//!   arm 0.27 s with the machine file's values); a frozen or stuck sensor shows no speed and
+//!   is judged as before.
 //!   Judged only while the joint's section is the only one open: with several open, the
 //!   pump's flow divides by pressure (a lifting boom gets nothing while the arm moves at low
 //!   pressure, measured in collect mode: 0.17 °/s at u = 0.32 with the arm at 0.35), so no
@@ -47,7 +54,8 @@ struct Window {
     armed_ns: Option<u64>,
     /// Previous evaluation, for the integration step.
     last_ns: u64,
-    /// Lower bound of the speed now (rad/s).
+    /// Lower bound of the speed now (rad/s, in the commanded direction; negative while the
+    /// joint still moves against it).
     v_lb: f64,
     /// Expected motion accumulated since the delay ended (rad).
     expected: f64,
@@ -132,12 +140,15 @@ impl ResponseCheck {
         self.w = [Window::default(); 3];
     }
 
-    /// One tick: the estimate `q` (with validity), the commands in the last frames, the valve
-    /// drivers' reports and the identical-reading runs `[swing, boom, arm]` of the sensors.
+    /// One tick: the estimate `q` and its rate `qd` (with validity), the commands in the last
+    /// frames, the valve drivers' reports and the identical-reading runs `[swing, boom, arm]`
+    /// of the sensors.
+    #[allow(clippy::too_many_arguments)]
     pub fn check(
         &mut self,
         now_ns: u64,
         q: [f64; 3],
+        qd: [f64; 3],
         valid: [bool; 3],
         u_sent: [f64; 3],
         fb: &[Option<ValveFeedback>; 3],
@@ -161,9 +172,12 @@ impl ResponseCheck {
                 continue;
             }
             if w.armed_ns.is_none() {
+                // Moving against the command: the joint has to stop before it can follow.
+                let against = (-qd[j] * u.signum()).clamp(0.0, self.v_bound[j]);
                 *w = Window {
                     armed_ns: Some(now_ns),
                     last_ns: now_ns,
+                    v_lb: if against.is_finite() { -against } else { 0.0 },
                     ..Window::default()
                 };
             }
@@ -178,7 +192,7 @@ impl ResponseCheck {
                 ((u.abs() - self.dead_zone[j]) / (1.0 - self.dead_zone[j])).clamp(0.0, 1.0);
             let target = self.v_bound[j] * opening;
             w.v_lb = (w.v_lb + self.accel[j] * dt).min(target);
-            w.expected += w.v_lb * dt;
+            w.expected += w.v_lb.max(0.0) * dt;
             w.push(now_ns, q[j]);
             // Sliding window: the shortest recent stretch in which `judge_motion_deg` was
             // expected, else the whole `timeout_ms` if `min_judge_deg` was; so a sensor that
