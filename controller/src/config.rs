@@ -286,6 +286,19 @@ pub struct NmpcConfig {
     /// the paper (0 = off, eq. 8 as written).
     #[serde(default)]
     pub brake_by_closing_rad_s: [f32; JOINTS],
+    /// Offset-free correction (not in the paper; 0 = off): per joint, the gain in (0, 1] of a
+    /// first-order filter on the model's measured drift. Every tick, once the outcome of the
+    /// inputs applied `N` ticks ago is known, the error of `G + H` on that window is fitted
+    /// as a constant rate (rad per period); the filtered rate `d` is added to the prediction,
+    /// `d (i + 2)` at step `i` (the model predicts from `y_{t-1}`). An integrating disturbance
+    /// model, as offset-free MPC uses: a steady bias of the model near rest (a boom it
+    /// believes sinks under the payload) no longer holds the joint off its target.
+    #[serde(default)]
+    pub disturbance_gain: [f32; JOINTS],
+    /// Bound on `|d|` of `disturbance_gain` (rad/s; 0 = unbounded): during fast motion the
+    /// window's error is mostly transient, and a large estimate would steer the next stop.
+    #[serde(default)]
+    pub disturbance_max_rad_s: [f32; JOINTS],
     /// GD iterations per solve (paper: 30).
     #[serde(default = "default_iterations")]
     pub max_iterations: u32,
@@ -585,6 +598,18 @@ impl ControllerConfig {
             "must be in [0, 100] rad/s (0 = off)",
         )?;
         check_each(
+            &n.disturbance_gain,
+            "nmpc.disturbance_gain",
+            |v| (0.0..=1.0).contains(&v),
+            "must be in [0, 1] (0 = off)",
+        )?;
+        check_each(
+            &n.disturbance_max_rad_s,
+            "nmpc.disturbance_max_rad_s",
+            |v| (0.0..=100.0).contains(&v),
+            "must be in [0, 100] rad/s (0 = unbounded)",
+        )?;
+        check_each(
             &n.rate_weight,
             "nmpc.rate_weight",
             |v| (0.0..=1e9).contains(&v),
@@ -726,6 +751,8 @@ impl ControllerConfig {
                 opening_weight: [0.0; JOINTS],
                 dead_band_rad: [0.0; JOINTS],
                 brake_by_closing_rad_s: [0.0; JOINTS],
+                disturbance_gain: [0.0; JOINTS],
+                disturbance_max_rad_s: [0.0; JOINTS],
                 max_iterations: 30,
                 tolerance: 0.0,
                 output: OutputRule::Mean,

@@ -73,6 +73,10 @@ fn thousand_ticks_allocate_nothing() {
         cfg.nmpc.gear_search = search;
         cfg.nmpc.warm_start = warm;
         cfg.nmpc.output = output;
+        // The second variant also runs the disturbance estimate (an extra H forward a tick).
+        if warm {
+            cfg.nmpc.disturbance_gain = [0.05; 3];
+        }
         let w = SsmpWeights::random(ModelMeta::new(h, n, j, 20), 3);
         let mut c = Nmpc::new(&cfg, &w).unwrap();
         let r_pos: Vec<f32> = (0..3 * n).map(|i| [0.5, -0.2, 0.4][i % 3]).collect();

@@ -44,6 +44,16 @@
 //! (more swing crossover-relief loss), so it ships at 0. The warm start made the swing ring
 //! and the task fail (no-response trip); it ships off.
 //!
+//! `disturbance_gain` (offset-free MPC: the model's drift on the last completed window,
+//! filtered, added to the prediction as a constant rate) removes the offset of a drift the
+//! model lacks (`disturbance_estimate_removes_the_offset_of_an_unmodelled_drift`: 4.7 to 0.8
+//! mrad). On the demo task with gain 0.05 and a 0.02 rad/s bound it cut the engine energy from
+//! 473.5 to 455.6 kJ (swing crossover relief 59 to 47 kJ) and the largest final error from
+//! 0.0149 to 0.0106 rad, but the task took 26.8 s instead of 25.9 s and the boom oscillation
+//! while held rose from 0.18 to 0.22 deg (over the 0.2 deg the control issue allows); on the
+//! boom alone it trades oscillation for energy, on swing and arm alone it changes little. It
+//! ships off; `gateway experiment paper` carries it as an ablation.
+//!
 //! # Dead zone
 //! A closed-centre spool passes no flow until the command leaves its overlap (about 0.2 of
 //! the range): a model of the valve commands is flat there, its gradient is zero, and the GD,
@@ -204,6 +214,11 @@ pub struct Nmpc {
     valve_min: [f32; JOINTS],
     valve_max: [f32; JOINTS],
     brake_by_closing: [f32; JOINTS],
+    /// `nmpc.disturbance_gain`, `nmpc.disturbance_max_rad_s` (as rad per period).
+    dist_gain: [f32; JOINTS],
+    dist_max: [f32; JOINTS],
+    /// The filtered drift of the model, rad per period (see [`Self::disturbance`]).
+    dist: [f32; JOINTS],
     /// This tick's box for the openings: the configured one, narrowed by
     /// `brake_by_closing` to the side of the motion.
     lo: [f32; JOINTS],
@@ -233,6 +248,8 @@ pub struct Nmpc {
     c: AlignedBuf,
     feat: AlignedBuf,
     ch: AlignedBuf,
+    /// H's history term of the sample being formed (the disturbance estimate).
+    ch_sample: AlignedBuf,
     h_hist: AlignedBuf,
     sample: AlignedBuf,
     target: AlignedBuf,
@@ -338,6 +355,7 @@ impl Nmpc {
             g_tape: MlpTape::new(model.g()),
             h_tape: online.tape(),
             ch: z(online.hidden_len()),
+            ch_sample: z(online.hidden_len()),
             h_hist: z(online.input_len() - online.history_offset()),
             sample: z(online.input_len()),
             use_h: cfg.online.enabled,
@@ -367,6 +385,15 @@ impl Nmpc {
             valve_min: nc.valve_min,
             valve_max: nc.valve_max,
             brake_by_closing: nc.brake_by_closing_rad_s,
+            dist_gain: nc.disturbance_gain,
+            dist_max: nc.disturbance_max_rad_s.map(|v| {
+                if v > 0.0 {
+                    v * cfg.period_ms as f32 * 1e-3
+                } else {
+                    f32::INFINITY
+                }
+            }),
+            dist: [0.0; JOINTS],
             lo: nc.valve_min,
             hi: nc.valve_max,
             gear_rpm: cfg.gears.rpm,
@@ -467,6 +494,7 @@ impl Nmpc {
     /// is kept; samples are only formed from ticks prepared after this call.
     pub fn start_task(&mut self) {
         self.online.reset();
+        self.dist = [0.0; JOINTS];
         self.prev_valid = false;
         self.gear = self.initial_gear;
         self.last_switch = None;
@@ -614,8 +642,10 @@ impl Nmpc {
             self.v_applied[k] = valve_to_opening(input.applied[k], self.dead_zone[k]);
         }
         self.y_prev = self.hist.q[self.hist.slot(t - 1)];
-        if self.use_h {
+        if self.use_h || self.dist_gain.iter().any(|&g| g > 0.0) {
             self.residual_sample(t);
+        }
+        if self.use_h {
             Self::gather_window(&self.hist, h, t, &mut self.h_hist);
             self.online.mlp().history_term(&self.h_hist, &mut self.ch);
         }
@@ -661,9 +691,60 @@ impl Nmpc {
         for i in 0..n3 {
             self.target[i] -= self.g_tape.out[i];
         }
-        if self.target[..n3].iter().all(|v| v.is_finite()) {
+        if !self.target[..n3].iter().all(|v| v.is_finite()) {
+            return;
+        }
+        if self.dist_gain.iter().any(|&g| g > 0.0) {
+            self.update_disturbance();
+        }
+        if self.use_h {
             self.online.push_sample(&self.sample, &self.target);
         }
+    }
+
+    /// Fits the error of `G + H` on the sample just formed (`self.target` is the actual
+    /// change minus G's, normalised) as a constant rate and filters it into `self.dist`.
+    fn update_disturbance(&mut self) {
+        let n3 = JOINTS * self.n;
+        let up = self.up;
+        if self.use_h {
+            let mlp = self.online.mlp();
+            mlp.history_term(&self.sample[up..], &mut self.ch_sample);
+            mlp.forward(&self.ch_sample, &self.sample[..up], &mut self.h_tape);
+        }
+        let range = self.model.output_range();
+        // Least squares of e_i = d (i + 2): d = sum e_i (i + 2) / sum (i + 2)^2.
+        let mut num = [0.0f32; JOINTS];
+        let mut den = 0.0f32;
+        for i in 0..self.n {
+            let w = (i + 2) as f32;
+            den += w * w;
+            for (k, nk) in num.iter_mut().enumerate() {
+                let idx = i * JOINTS + k;
+                let h = if self.use_h {
+                    self.h_tape.out[idx]
+                } else {
+                    0.0
+                };
+                *nk += w * (self.target[idx] - h) * range[idx];
+            }
+        }
+        debug_assert!(n3 <= self.target.len());
+        for k in 0..JOINTS {
+            let g = self.dist_gain[k];
+            let d = (num[k] / den).clamp(-self.dist_max[k], self.dist_max[k]);
+            if g > 0.0 && d.is_finite() {
+                self.dist[k] += g * (d - self.dist[k]);
+            }
+        }
+    }
+
+    /// The filtered drift of `G + H` per joint (rad/s) that the prediction is corrected by
+    /// (`nmpc.disturbance_gain`; zero when off).
+    #[must_use]
+    pub fn disturbance(&self) -> [f32; JOINTS] {
+        let per_s = 1e9 / self.period_ns as f32;
+        self.dist.map(|d| d * per_s)
     }
 
     /// Evaluates `J` at `self.u` (prediction into `self.pred`); with `grad`, also the gradient
@@ -688,8 +769,9 @@ impl Nmpc {
         }
         self.model.denormalize_output(&self.z, &mut self.pred);
         for i in 0..self.n {
+            let steps = (i + 2) as f32;
             for k in 0..JOINTS {
-                self.pred[i * JOINTS + k] += self.y_prev[k];
+                self.pred[i * JOINTS + k] += self.y_prev[k] + steps * self.dist[k];
             }
         }
         if !self.pred.iter().all(|v| v.is_finite()) {

@@ -646,6 +646,19 @@ struct FlowRun {
 /// opening past it; 0: v = u). The model's own `valve_dead_zone` says what it compensates.
 /// The model lacks the motion between t-1 and t, a real mismatch.
 fn run_flow_machine(w: &SsmpWeights, n: usize, step: [f32; 3], overlap: f32) -> FlowRun {
+    run_flow_machine_with(w, n, step, overlap, [0.0; 3], |_| {})
+}
+
+/// [`run_flow_machine`] with a drift the model does not know (rad per period, added to every
+/// joint every tick, as a load sinking a boom) and a configuration hook.
+fn run_flow_machine_with(
+    w: &SsmpWeights,
+    n: usize,
+    step: [f32; 3],
+    overlap: f32,
+    drift: [f32; 3],
+    tune: impl Fn(&mut ControllerConfig),
+) -> FlowRun {
     let mut cfg = ControllerConfig::for_dims(1, n, w.meta.hidden);
     cfg.online.enabled = false;
     cfg.nmpc.velocity_weight = [1e-3; JOINTS];
@@ -653,6 +666,7 @@ fn run_flow_machine(w: &SsmpWeights, n: usize, step: [f32; 3], overlap: f32) -> 
     // tick, the step must be large enough to still act on a 1 cm-scale error.
     cfg.nmpc.step_size = 20.0;
     cfg.nmpc.error_threshold_rad = 0.02;
+    tune(&mut cfg);
     let mut c = Nmpc::new(&cfg, w).unwrap();
     let mut q = [0.0f32; 3];
     let mut applied = [0.0, 0.0, 0.0, 1150.0];
@@ -688,7 +702,7 @@ fn run_flow_machine(w: &SsmpWeights, n: usize, step: [f32; 3], overlap: f32) -> 
                 inside_overlap += 1;
             }
             let v = crate::model::meta::valve_to_opening(u, overlap);
-            q[j] += step[j] * ((v + w_n).max(0.0) - (w_n - v).max(0.0));
+            q[j] += step[j] * ((v + w_n).max(0.0) - (w_n - v).max(0.0)) + drift[j];
         }
         applied = [cmd.valves[0], cmd.valves[1], cmd.valves[2], cmd.engine_rpm];
     }
@@ -742,6 +756,47 @@ fn dead_zone_model_commands_past_the_overlap_and_reaches_the_target() {
             r.target[j]
         );
     }
+}
+
+#[test]
+fn disturbance_estimate_removes_the_offset_of_an_unmodelled_drift() {
+    // The boom sinks 0.5 mrad per period (25 mrad/s) whatever the valve does; the model does
+    // not know it and H is off. Without the estimate the NMPC, having no integral action,
+    // holds the boom below its target (measured: 4.7 mrad); with it the estimate finds the
+    // drift (-21.8 mrad/s: the flow machine also moves between t-1 and t, which the model
+    // lacks) and the offset falls to 0.8 mrad.
+    let n = 10;
+    let step = [0.01f32, 0.01, -0.01];
+    let w = crate::model::synthetic::flow_model(n, step);
+    let drift = [0.0, -5e-4, 0.0];
+    // The shipped step rule (no eq. 12 scaling): with it, a cold-started GD cannot build the
+    // opening for a 1 cm error whatever the prediction says.
+    let shipped = |cfg: &mut ControllerConfig| {
+        cfg.nmpc.error_threshold_rad = 0.0;
+        cfg.nmpc.step_size = 2.5;
+    };
+    let off = run_flow_machine_with(&w, n, step, 0.0, drift, shipped);
+    let on = run_flow_machine_with(&w, n, step, 0.0, drift, |cfg| {
+        shipped(cfg);
+        cfg.nmpc.disturbance_gain = [0.1; JOINTS];
+    });
+    let e_off = (off.q[1] - off.target[1]).abs();
+    let e_on = (on.q[1] - on.target[1]).abs();
+    assert!(
+        e_off > 2e-3,
+        "the drift should leave an offset without the estimate: {e_off}"
+    );
+    assert!(e_on < 0.3 * e_off, "offset {e_off} -> {e_on}");
+    assert_eq!(off.controller.disturbance(), [0.0; 3]);
+    let d = on.controller.disturbance();
+    assert!(
+        (d[1] + 0.025).abs() < 0.005,
+        "estimated drift {d:?} rad/s, actual -0.025"
+    );
+    assert!(
+        d[0].abs() < 0.005 && d[2].abs() < 0.005,
+        "no drift on swing or arm: {d:?}"
+    );
 }
 
 /// The rate and opening terms (not in the paper) add exactly

@@ -630,7 +630,7 @@ pub fn paper(opts: &Options) -> Result<Outcome, GatewayError> {
         out.insert("c_output_and_blocking".into(), Value::Object(c_json));
 
         // e. Ablations.
-        let ablations: [(&str, &[(&str, &str)]); 6] = [
+        let ablations: [(&str, &[(&str, &str)]); 7] = [
             ("default", &[]),
             ("warm start off", &[("controller.nmpc.warm_start", "false")]),
             ("warm start on", &[("controller.nmpc.warm_start", "true")]),
@@ -645,6 +645,16 @@ pub fn paper(opts: &Options) -> Result<Outcome, GatewayError> {
             (
                 "online model off",
                 &[("controller.online.enabled", "false")],
+            ),
+            (
+                "disturbance estimate on",
+                &[
+                    ("controller.nmpc.disturbance_gain", "[0.05, 0.05, 0.05]"),
+                    (
+                        "controller.nmpc.disturbance_max_rad_s",
+                        "[0.02, 0.02, 0.02]",
+                    ),
+                ],
             ),
         ];
         let mut e_json = serde_json::Map::new();
