@@ -24,7 +24,16 @@
 //! `Z1' = Z1 - eta D1 (X^T X)`, where the Gram matrix `X^T X` is `B x B`. The loops update `Z1`
 //! through it and the accumulated `sum D1` is applied to `W1` once at the end: exact algebra,
 //! 7.7 instead of 18 MFLOP per tick at the paper's sizes. [`BatchSelection::Random`] redraws
-//! the batch every loop and takes the direct route.
+//! the batch every loop and takes the direct route, with two exact savings on the first layer
+//! (which is 13 of its 19 MFLOP): the forward product skips the zero padding of the input,
+//! and the update `W1 -= eta D1 X^T` skips the zeros of `D1` (`D1 = 0` wherever `Z1 <= 0`),
+//! one [`kernels::spmv_scaled`] per row of `W1` over the samples where that
+//! unit was active.
+//!
+//! Not done (an idea, not measured): a Gram route for random batches. The draws do not depend
+//! on the weights, so all batches of a tick could be drawn first and every `Z1_k` computed from
+//! one product `W1_0 [X_0 .. X_9]` plus Gram corrections `X_l^T X_k`; that does not cut the
+//! FLOPs (the forward and the update stay `hid x inp x 160`), it only widens the products.
 //!
 //! # Why random batches from a long ring (measured)
 //! With the shipped model (h 20, N 10, j 128) on the held-out 1.5 t trajectories of `gateway
@@ -45,7 +54,7 @@
 
 use crate::align::{AlignedBuf, pad16};
 use crate::config::{BatchSelection, OnlineConfig};
-use crate::kernels::{self, Isa, Lhs};
+use crate::kernels::{self, ActiveSet, Isa, Lhs};
 use crate::mlp::{HistoryWeights, LayersMut, Mlp, MlpShape, MlpTape};
 use crate::rng::SplitMix64;
 
@@ -124,6 +133,13 @@ pub struct OnlineModel {
     d1t: AlignedBuf,
     d1sum: AlignedBuf,
     rowsum: AlignedBuf,
+    /// The samples of one row of `Z1` with a positive pre-activation (those whose `D1` entry
+    /// can be non-zero) and `D1` at them: the sparse `W1` update.
+    active: ActiveSet,
+    active_d: AlignedBuf,
+    /// Random batches take the dense route of before issue 15 (see
+    /// [`OnlineModel::set_dense_reference`]).
+    dense_reference: bool,
 }
 
 /// Each row `i < rows` of `z` (stride `ld`, `n` columns) set to `b[i]`.
@@ -202,6 +218,9 @@ impl OnlineModel {
             d1t: z(hidp * bp),
             d1sum: z(hidp * bp),
             rowsum: z(hidp.max(op)),
+            active: ActiveSet::new(bp),
+            active_d: z(bp),
+            dense_reference: false,
         };
         m.reset();
         m
@@ -255,6 +274,16 @@ impl OnlineModel {
                 &self.ring_t[s * self.op..(s + 1) * self.op],
             )
         })
+    }
+
+    /// With `on`, random batches take the dense route this crate used before issue 15: the
+    /// first layer over the whole padded input and `W1 -= eta_w D1 X^T` as one dense product.
+    /// The same arithmetic up to rounding order as the default (padding skipped, sparse `W1`
+    /// update); kept as the baseline of `nmpc-bench --online dense` and of the equivalence
+    /// test. Off by default.
+    #[doc(hidden)]
+    pub fn set_dense_reference(&mut self, on: bool) {
+        self.dense_reference = on;
     }
 
     /// Whether online learning is enabled.
@@ -323,12 +352,18 @@ impl OnlineModel {
         MlpTape::new(&self.mlp)
     }
 
-    /// Stores one training sample: `x` (`inp`, see module docs) and the normalised residual
-    /// `target` (`3N`). The oldest sample is overwritten when the ring is full.
+    /// Stores one training sample: `x` (`inp`, see module docs; its padding entries are
+    /// stored as zero) and the normalised residual `target` (`3N`). The oldest sample is
+    /// overwritten when the ring is full.
     pub fn push_sample(&mut self, x: &[f32], target: &[f32]) {
         let (inp, op) = (self.inp, self.op);
         let s = self.head;
-        self.ring_x[s * inp..(s + 1) * inp].copy_from_slice(&x[..inp]);
+        let row = &mut self.ring_x[s * inp..(s + 1) * inp];
+        row.copy_from_slice(&x[..inp]);
+        // The padding stays zero whatever the caller left there: the first layer skips it.
+        let MlpShape { n_u, n_hist, .. } = self.mlp.shape();
+        row[n_u..self.up].fill(0.0);
+        row[self.up + n_hist..].fill(0.0);
         let t = &mut self.ring_t[s * op..(s + 1) * op];
         t[..self.n_out].copy_from_slice(&target[..self.n_out]);
         self.head = (s + 1) % self.cap;
@@ -472,23 +507,72 @@ impl OnlineModel {
         loss
     }
 
-    /// `Z1 = W1 X + b1` for the gathered batch.
+    /// `Z1 = W1 X + b1` for the gathered batch, over the real input features only: the
+    /// padding columns of `W1` and rows of `X` are zero, so two products (future inputs,
+    /// history) skip them.
     fn first_layer(&mut self) {
-        let (hidp, bp, inp) = (self.hidp, self.bp, self.inp);
+        let (hidp, bp, inp, up) = (self.hidp, self.bp, self.inp, self.up);
+        let MlpShape { n_u, n_hist, .. } = self.mlp.shape();
         let [w1, b1, ..] = self.mlp.parameters();
         broadcast_rows(&mut self.z1t, b1, hidp, bp);
-        kernels::gemm(
-            self.isa,
-            hidp,
-            bp,
-            inp,
-            1.0,
-            Lhs::rows(w1, inp),
-            &self.xt,
-            bp,
-            &mut self.z1t,
-            bp,
-        );
+        if self.dense_reference {
+            kernels::gemm(
+                self.isa,
+                hidp,
+                bp,
+                inp,
+                1.0,
+                Lhs::rows(w1, inp),
+                &self.xt,
+                bp,
+                &mut self.z1t,
+                bp,
+            );
+            return;
+        }
+        for (col, len) in [(0, n_u), (up, n_hist)] {
+            kernels::gemm(
+                self.isa,
+                hidp,
+                bp,
+                len,
+                1.0,
+                Lhs::rows(&w1[col..], inp),
+                &self.xt[col * bp..],
+                bp,
+                &mut self.z1t,
+                bp,
+            );
+        }
+    }
+
+    /// `W1 -= eta_w D1 X^T` for the gathered batch, row by row over the samples whose entry of
+    /// `D1` can be non-zero: `D1 = relu'(Z1) * (W2^T D2)` is zero wherever `Z1 <= 0`, and skipping exact zeros changes nothing but the rounding order.
+    /// Each row is one [`kernels::spmv_scaled`] over the rows of `X` (sample-major).
+    fn sparse_w1_update(&mut self) {
+        let (isa, bp, inp, nb) = (self.isa, self.bp, self.inp, self.batch);
+        let hid = self.mlp.shape().hidden;
+        let w1 = self.mlp.layers_mut().w1;
+        for u in 0..hid {
+            let row = u * bp;
+            kernels::relu_compact(isa, &self.z1t[row..row + nb], &mut self.active);
+            let n = self.active.len();
+            if n == 0 {
+                continue;
+            }
+            self.active
+                .gather(&self.d1t[row..row + nb], &mut self.active_d);
+            kernels::spmv_scaled(
+                isa,
+                &self.active,
+                &self.active_d,
+                &self.xs,
+                inp,
+                inp,
+                -self.lr_w,
+                &mut w1[u * inp..(u + 1) * inp],
+            );
+        }
     }
 
     /// `loops_per_tick` SGD steps (see module docs). Allocation-free.
@@ -579,18 +663,22 @@ impl OnlineModel {
                         status.loss_first = loss;
                     }
                     status.loss_last = loss;
-                    kernels::gemm(
-                        isa,
-                        hidp,
-                        inp,
-                        bp,
-                        -self.lr_w,
-                        Lhs::rows(&self.d1t, bp),
-                        &self.xs,
-                        inp,
-                        self.mlp.layers_mut().w1,
-                        inp,
-                    );
+                    if self.dense_reference {
+                        kernels::gemm(
+                            isa,
+                            hidp,
+                            inp,
+                            bp,
+                            -self.lr_w,
+                            Lhs::rows(&self.d1t, bp),
+                            &self.xs,
+                            inp,
+                            self.mlp.layers_mut().w1,
+                            inp,
+                        );
+                    } else {
+                        self.sparse_w1_update();
+                    }
                 }
             }
         }

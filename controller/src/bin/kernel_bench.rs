@@ -3,7 +3,8 @@
 //!
 //! Each line: `kernel`, `shape`, `simd`, `ns` (median of 201 runs of a batch of calls),
 //! `gflops` (dense FLOPs per second). Weights and operands stay in cache between calls, as
-//! they do in the tick.
+//! they do in the tick. The first line of each variant is `fma_peak`: independent FMAs on
+//! register accumulators, the single-core limit the other lines compare with.
 
 use std::time::Instant;
 
@@ -46,6 +47,60 @@ fn line(kernel: &str, shape: &str, isa: Isa, ns: f64, flop: f64) {
     );
 }
 
+/// The `fma_peak` line of `isa` ([`kernels::fma_peak`]: best of 20 runs).
+fn peak_line(isa: Isa) {
+    let accumulators = match isa.kind() {
+        kernels::IsaKind::Avx512 => 24,
+        kernels::IsaKind::Avx2 => 12,
+        kernels::IsaKind::Portable => 8,
+    };
+    let gf = kernels::measure_peak_gflops(isa, 200_000, 20);
+    println!(
+        "{{\"kernel\":\"fma_peak\",\"shape\":\"{accumulators} accumulators in registers\",\"simd\":\"{:?}\",\"gflops\":{gf:.1}}}",
+        isa.kind()
+    );
+}
+
+/// One `OnlineModel::train` (10 loops, batch 16, random batches from a full 1024 ring) at
+/// h = 20, N = 10: median of 400 calls, a new sample pushed before each.
+fn online_train(isa: Isa, rng: &mut SplitMix64) {
+    use controller::config::OnlineConfig;
+    use controller::online::OnlineModel;
+    let cfg = OnlineConfig::with_learning_rate(1e-3);
+    let mut m = OnlineModel::new(40, 260, 30, &cfg, isa);
+    let mut x = vec![0.0f32; m.input_len()];
+    let t: Vec<f32> = (0..30).map(|_| rng.symmetric(0.01)).collect();
+    let push = |m: &mut OnlineModel, rng: &mut SplitMix64, x: &mut Vec<f32>| {
+        for v in &mut x[..40] {
+            *v = rng.next_f32();
+        }
+        let off = m.history_offset();
+        for v in &mut x[off..off + 260] {
+            *v = rng.next_f32();
+        }
+        m.push_sample(x, &t);
+    };
+    for _ in 0..1024 {
+        push(&mut m, rng, &mut x);
+    }
+    let mut ns: Vec<f64> = (0..400)
+        .map(|_| {
+            push(&mut m, rng, &mut x);
+            let s = Instant::now();
+            m.train();
+            s.elapsed().as_secs_f64() * 1e9
+        })
+        .collect();
+    ns.sort_by(f64::total_cmp);
+    line(
+        "online_train",
+        "h20 N10 hid64 B16 L10 random",
+        isa,
+        ns[200],
+        0.0,
+    );
+}
+
 fn main() {
     let mut rng = SplitMix64::new(1);
     // (m, n, k, L transposed?, what)
@@ -59,6 +114,8 @@ fn main() {
         (16, 64, 64, false, "sample-major A1 W2^T (alternative)"),
     ];
     for isa in Isa::available() {
+        peak_line(isa);
+        online_train(isa, &mut rng);
         for &(m, n, k, trans, what) in &shapes {
             let l = rand_buf(&mut rng, m * k);
             let r = rand_buf(&mut rng, k * n);

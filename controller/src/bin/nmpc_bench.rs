@@ -3,16 +3,24 @@
 //!
 //! ```text
 //! cargo run --release -p controller --bin nmpc-bench -- --json [--ticks 1000] [--warmup 200]
-//!     [--simd auto|avx512|avx2|portable] [--study warm-start] [--only h,j,N]
+//!     [--simd auto|avx512|avx2|portable] [--study warm-start] [--only h,j,N] [--baseline]
 //! ```
 //!
 //! Default output: one JSON line per configuration with the keys of the issue (`h, j, N,
 //! predict_ms_median, predict_ms_p99, online_ms_median, ..., tick_ms_p99`) plus the
-//! dense-equivalent FLOP count of each phase and the GFLOP/s at the median. Phases: `predict`
+//! dense-equivalent FLOP count of each phase (multiply and add counted separately; work the
+//! kernels skip, such as the zeros of the sparse `W1` update, still counts), the GFLOP/s at
+//! the median, and `peak_gflops`, the single-core FMA peak of the kernel variant in use
+//! measured in the same run ([`controller::kernels::fma_peak`]). Phases: `predict`
 //! = [`Nmpc::prepare`] (new cell, LSTM over h cells, history terms of G and H, the residual
 //! sample's G forward); `nmpc` = [`Nmpc::solve`] (30 GD iterations, gear costs, command);
 //! `online` = [`Nmpc::learn`] (10 SGD loops, batch 16, the configured batch selection: random
 //! by default); `tick` = all three.
+//!
+//! `--baseline` runs a second controller beside each one, fed the same inputs, the two
+//! alternating tick by tick, whose online model takes the dense route of before issue 15
+//! (`OnlineModel::set_dense_reference`), and adds its `dense_online_ms_*`, `dense_tick_ms_*`
+//! and the median ratios `online_speedup`, `tick_speedup` to the line.
 //!
 //! `--study warm-start` instead compares cold and warm starts on identical problems: the
 //! random h=20 j=128 N=10 model on a synthetic trajectory, and the synthetic flow model
@@ -36,6 +44,7 @@ struct Args {
     simd: SimdChoice,
     study: Option<String>,
     only: Option<(usize, usize, usize)>,
+    baseline: bool,
 }
 
 fn parse_args() -> Result<Args> {
@@ -46,11 +55,13 @@ fn parse_args() -> Result<Args> {
         simd: SimdChoice::Auto,
         study: None,
         only: None,
+        baseline: false,
     };
     let mut it = std::env::args().skip(1);
     while let Some(arg) = it.next() {
         match arg.as_str() {
             "--json" => a.json = true,
+            "--baseline" => a.baseline = true,
             "--ticks" => a.ticks = it.next().context("--ticks needs a value")?.parse()?,
             "--warmup" => a.warmup = it.next().context("--warmup needs a value")?.parse()?,
             "--simd" => {
@@ -151,22 +162,30 @@ fn measurement(k: usize, rng: &mut SplitMix64) -> ([f32; 9], [f32; 4]) {
     (x, u)
 }
 
-fn bench(h: usize, j: usize, n: usize, args: &Args) -> Result<String> {
+/// Sorted per-phase times of one controller: predict, nmpc, online, tick (ms).
+type PhaseTimes = [Vec<f64>; 4];
+
+fn bench(h: usize, j: usize, n: usize, args: &Args, peak: f64) -> Result<String> {
     let (cfg, w) = setup(h, j, n, args.simd)?;
-    let mut c = Nmpc::new(&cfg, &w)?;
+    // Controller 0 as configured; with --baseline, controller 1 takes the online model's
+    // dense reference route, fed the same inputs, the two alternating tick by tick.
+    let mut ctl = vec![Nmpc::new(&cfg, &w)?];
+    if args.baseline {
+        let mut b = Nmpc::new(&cfg, &w)?;
+        b.set_online_dense_reference(true);
+        ctl.push(b);
+    }
     let r_pos: Vec<f32> = (0..3 * n).map(|i| [0.6, 0.4, -0.3][i % 3]).collect();
     let r_vel = vec![0.0f32; 3 * n];
     let mut rng = SplitMix64::new(7);
     let total = args.warmup + args.ticks;
-    let mut times = [
-        Vec::with_capacity(total),
-        Vec::with_capacity(total),
-        Vec::with_capacity(total),
-        Vec::with_capacity(total),
-    ];
-    let mut iterations = 0u64;
-    let mut trained = 0u64;
-    let mut last = None;
+    let mut times: Vec<PhaseTimes> = ctl
+        .iter()
+        .map(|_| std::array::from_fn(|_| Vec::with_capacity(total)))
+        .collect();
+    let mut iterations = vec![0u64; ctl.len()];
+    let mut trained = vec![0u64; ctl.len()];
+    let mut last = vec![None; ctl.len()];
     for k in 0..total {
         let (state, applied) = measurement(k, &mut rng);
         let input = TickInput {
@@ -178,43 +197,69 @@ fn bench(h: usize, j: usize, n: usize, args: &Args) -> Result<String> {
                 velocity_rad_s: &r_vel,
             },
         };
-        let t0 = Instant::now();
-        let ready = c.prepare(&input).is_ok();
-        let t1 = Instant::now();
-        if !ready {
-            continue;
-        }
-        let sol = *c.solve()?;
-        let t2 = Instant::now();
-        let st = c.learn();
-        let t3 = Instant::now();
-        if k >= args.warmup {
-            let d = |a: Instant, b: Instant| (b - a).as_secs_f64() * 1e3;
-            times[0].push(d(t0, t1));
-            times[1].push(d(t1, t2));
-            times[2].push(d(t2, t3));
-            times[3].push(d(t0, t3));
-            iterations += u64::from(sol.status.iterations);
-            trained += u64::from(st.outcome == controller::online::TrainOutcome::Trained);
-            last = Some(sol);
+        // Alternate which controller goes first so neither always runs on a warm cache.
+        for q in 0..ctl.len() {
+            let i = (q + k) % ctl.len();
+            let c = &mut ctl[i];
+            let t0 = Instant::now();
+            let ready = c.prepare(&input).is_ok();
+            let t1 = Instant::now();
+            if !ready {
+                continue;
+            }
+            let sol = *c.solve()?;
+            let t2 = Instant::now();
+            let st = c.learn();
+            let t3 = Instant::now();
+            if k >= args.warmup {
+                let d = |a: Instant, b: Instant| (b - a).as_secs_f64() * 1e3;
+                let t = &mut times[i];
+                t[0].push(d(t0, t1));
+                t[1].push(d(t1, t2));
+                t[2].push(d(t2, t3));
+                t[3].push(d(t0, t3));
+                iterations[i] += u64::from(sol.status.iterations);
+                trained[i] += u64::from(st.outcome == controller::online::TrainOutcome::Trained);
+                last[i] = Some(sol);
+            }
         }
     }
-    if trained != args.ticks as u64 {
+    if trained.iter().any(|&t| t != args.ticks as u64) {
         bail!(
-            "online model trained on {trained} of {} ticks (warm-up too short?)",
+            "online model trained on {trained:?} of {} ticks (warm-up too short?)",
             args.ticks
         );
     }
-    let stats: Vec<(f64, f64)> = times
+    let stats: Vec<Vec<(f64, f64)>> = times
         .iter_mut()
-        .map(|v| {
-            v.sort_by(f64::total_cmp);
-            (percentile(v, 0.5), percentile(v, 0.99))
+        .map(|t| {
+            t.iter_mut()
+                .map(|v| {
+                    v.sort_by(f64::total_cmp);
+                    (percentile(v, 0.5), percentile(v, 0.99))
+                })
+                .collect()
         })
         .collect();
     let (fp, fo, fn_) = flops(h, j, n, &cfg);
     let gf = |f: f64, ms: f64| f / (ms * 1e-3) / 1e9;
-    let sol = last.context("no solution")?;
+    let sol = last[0].context("no solution")?;
+    let s = &stats[0];
+    let baseline = stats.get(1).map_or_else(String::new, |b| {
+        format!(
+            concat!(
+                ",\"dense_online_ms_median\":{:.4},\"dense_online_ms_p99\":{:.4},",
+                "\"dense_tick_ms_median\":{:.4},\"dense_tick_ms_p99\":{:.4},",
+                "\"online_speedup\":{:.3},\"tick_speedup\":{:.3}"
+            ),
+            b[2].0,
+            b[2].1,
+            b[3].0,
+            b[3].1,
+            b[2].0 / s[2].0,
+            b[3].0 / s[3].0,
+        )
+    });
     Ok(format!(
         concat!(
             "{{\"h\":{},\"j\":{},\"N\":{},",
@@ -224,29 +269,32 @@ fn bench(h: usize, j: usize, n: usize, args: &Args) -> Result<String> {
             "\"tick_ms_median\":{:.4},\"tick_ms_p99\":{:.4},",
             "\"predict_mflop\":{:.3},\"online_mflop\":{:.3},\"nmpc_mflop\":{:.3},",
             "\"predict_gflops\":{:.1},\"online_gflops\":{:.1},\"nmpc_gflops\":{:.1},",
-            "\"gd_iterations_mean\":{:.1},\"ticks\":{},\"simd\":\"{:?}\",\"final_cost\":{:.4}}}"
+            "\"peak_gflops\":{:.1},",
+            "\"gd_iterations_mean\":{:.1},\"ticks\":{},\"simd\":\"{:?}\",\"final_cost\":{:.4}{}}}"
         ),
         h,
         j,
         n,
-        stats[0].0,
-        stats[0].1,
-        stats[2].0,
-        stats[2].1,
-        stats[1].0,
-        stats[1].1,
-        stats[3].0,
-        stats[3].1,
+        s[0].0,
+        s[0].1,
+        s[2].0,
+        s[2].1,
+        s[1].0,
+        s[1].1,
+        s[3].0,
+        s[3].1,
         fp / 1e6,
         fo / 1e6,
         fn_ / 1e6,
-        gf(fp, stats[0].0),
-        gf(fo, stats[2].0),
-        gf(fn_, stats[1].0),
-        iterations as f64 / args.ticks as f64,
+        gf(fp, s[0].0),
+        gf(fo, s[2].0),
+        gf(fn_, s[1].0),
+        peak,
+        iterations[0] as f64 / args.ticks as f64,
         args.ticks,
-        c.isa().kind(),
+        ctl[0].isa().kind(),
         sol.status.final_cost,
+        baseline,
     ))
 }
 
@@ -390,11 +438,17 @@ fn main() -> Result<()> {
         Some("warm-start") => return warm_start_studies(&args),
         Some(other) => bail!("unknown study {other}"),
     }
+    // The single-core FMA peak of the variant the controller will use, measured here.
+    let isa = {
+        let (cfg, w) = setup(10, 64, 5, args.simd)?;
+        Nmpc::new(&cfg, &w)?.isa()
+    };
+    let peak = controller::kernels::measure_peak_gflops(isa, 200_000, 20);
     for &(h, j, n) in &CONFIGS {
         if args.only.is_some_and(|o| o != (h, j, n)) {
             continue;
         }
-        let line = bench(h, j, n, &args)?;
+        let line = bench(h, j, n, &args, peak)?;
         if args.json {
             println!("{line}");
         } else {

@@ -225,13 +225,16 @@ unsafe fn spmv_block<S: Simd, const W: usize, const U: usize>(
     val: *const f32,
     r: *const f32,
     ldr: usize,
+    alpha: Option<S::V>,
     y: *mut f32,
 ) {
     // SAFETY: the caller's contract.
     unsafe {
         let mut acc = [[S::zero(); W]; U];
-        for v in 0..W {
-            acc[0][v] = S::load(y.add(v * S::LANES));
+        if alpha.is_none() {
+            for v in 0..W {
+                acc[0][v] = S::load(y.add(v * S::LANES));
+            }
         }
         let mut t = 0;
         while t + U <= nnz {
@@ -257,14 +260,20 @@ unsafe fn spmv_block<S: Simd, const W: usize, const U: usize>(
             for a in acc.iter().skip(1) {
                 s = S::add(s, a[v]);
             }
-            S::store(y.add(v * S::LANES), s);
+            let p = y.add(v * S::LANES);
+            match alpha {
+                None => S::store(p, s),
+                Some(al) => S::store(p, S::fma(al, s, S::load(p))),
+            }
         }
     }
 }
 
 /// `y[0..n] += sum_t val[t] * R[idx[t], 0..n]`: a vector-matrix product over the non-zero
 /// entries of a ReLU activation only. Column blocks of `NR` vectors, then narrower blocks
-/// whose `t` loop is split so there are always about eight independent FMA chains.
+/// whose `t` loop is split so there are always about eight independent FMA chains. With
+/// `alpha`, `y += alpha * sum_t ...`, the sum accumulated from zero and scaled once (the
+/// rounding of [`gemm`]'s `C += alpha L R`).
 ///
 /// # Safety
 /// `n` is a multiple of `S::LANES`; `idx`, `val` hold `nnz` entries; every row `idx[t]` of `R`
@@ -277,30 +286,32 @@ pub(crate) unsafe fn spmv<S: Simd, const NR: usize>(
     r: *const f32,
     ldr: usize,
     n: usize,
+    alpha: Option<f32>,
     y: *mut f32,
 ) {
     // SAFETY: every block addresses columns inside `0..n`.
     unsafe {
+        let alpha = alpha.map(|a| S::splat(a));
         let nv = n / S::LANES;
         let mut q = 0;
         while q + NR <= nv {
             let col = q * S::LANES;
-            spmv_block::<S, NR, 1>(nnz, idx, val, r.add(col), ldr, y.add(col));
+            spmv_block::<S, NR, 1>(nnz, idx, val, r.add(col), ldr, alpha, y.add(col));
             q += NR;
         }
         if NR > 4 && q + 4 <= nv {
             let col = q * S::LANES;
-            spmv_block::<S, 4, 2>(nnz, idx, val, r.add(col), ldr, y.add(col));
+            spmv_block::<S, 4, 2>(nnz, idx, val, r.add(col), ldr, alpha, y.add(col));
             q += 4;
         }
         if NR > 2 && q + 2 <= nv {
             let col = q * S::LANES;
-            spmv_block::<S, 2, 4>(nnz, idx, val, r.add(col), ldr, y.add(col));
+            spmv_block::<S, 2, 4>(nnz, idx, val, r.add(col), ldr, alpha, y.add(col));
             q += 2;
         }
         if q < nv {
             let col = q * S::LANES;
-            spmv_block::<S, 1, 8>(nnz, idx, val, r.add(col), ldr, y.add(col));
+            spmv_block::<S, 1, 8>(nnz, idx, val, r.add(col), ldr, alpha, y.add(col));
         }
     }
 }
@@ -347,6 +358,34 @@ pub(crate) unsafe fn dot_rows<S: Simd>(
             *y.add(o) += S::hsum(acc);
             o += 1;
         }
+    }
+}
+
+/// `iters` rounds of `acc[i] = acc[i] * a + b` on `A` independent vector accumulators (the
+/// FMA peak probe); returns the sum of all lanes of all accumulators.
+///
+/// # Safety
+/// None beyond the ISA's features (register arithmetic only).
+#[inline(always)]
+pub(crate) unsafe fn fma_peak<S: Simd, const A: usize>(iters: usize) -> f32 {
+    // SAFETY: register arithmetic only.
+    unsafe {
+        let a = S::splat(core::hint::black_box(0.999_9));
+        let b = S::splat(core::hint::black_box(1e-4));
+        let mut acc = [S::zero(); A];
+        for (i, v) in acc.iter_mut().enumerate() {
+            *v = S::splat(i as f32 * 1e-3);
+        }
+        for _ in 0..iters {
+            for v in &mut acc {
+                *v = S::fma(*v, a, b);
+            }
+        }
+        let mut s = S::zero();
+        for v in acc {
+            s = S::add(s, v);
+        }
+        S::hsum(s)
     }
 }
 

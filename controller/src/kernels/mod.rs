@@ -121,7 +121,8 @@ macro_rules! isa_entries {
         m1 = $m1r:literal x $m1c:literal,
         wide = $wr:literal x $wc:literal if nv >= $wv:literal,
         narrow = $nr:literal x $nc:literal,
-        spmv = $snr:literal
+        spmv = $snr:literal,
+        peak = $peak:literal
     ) => {
         mod $name {
             use super::generic as g;
@@ -149,10 +150,10 @@ macro_rules! isa_entries {
             $(#[$attr])*
             pub(super) unsafe fn spmv(
                 nnz: usize, idx: *const u32, val: *const f32,
-                r: *const f32, ldr: usize, n: usize, y: *mut f32,
+                r: *const f32, ldr: usize, n: usize, alpha: Option<f32>, y: *mut f32,
             ) {
                 // SAFETY: forwarded contract of `generic::spmv`.
-                unsafe { g::spmv::<S, $snr>(nnz, idx, val, r, ldr, n, y) }
+                unsafe { g::spmv::<S, $snr>(nnz, idx, val, r, ldr, n, alpha, y) }
             }
 
             $(#[$attr])*
@@ -176,6 +177,12 @@ macro_rules! isa_entries {
             $(#[$attr])*
             pub(super) unsafe fn relu_compact(z: &[f32], idx: &mut [u32], val: &mut [f32]) -> usize {
                 isa_entries!(@compact $name, z, idx, val)
+            }
+
+            $(#[$attr])*
+            pub(super) unsafe fn fma_peak(iters: usize) -> f32 {
+                // SAFETY: register arithmetic only.
+                unsafe { g::fma_peak::<S, $peak>(iters) }
             }
 
             $(#[$attr])*
@@ -250,6 +257,21 @@ macro_rules! isa_entries {
         }
         n + g::relu_compact_from(&$z[i..], i, &mut $idx[n..], &mut $val[n..])
     }};
+    (@transpose avx2, $src:ident, $ld_src:ident, $rows:ident, $cols:ident, $dst:ident, $ld_dst:ident) => {{
+        // 8 x 8 register blocks; the caller checked that both extents are multiples of 16.
+        for r0 in (0..$rows).step_by(8) {
+            for c0 in (0..$cols).step_by(8) {
+                // SAFETY: block (r0, c0) lies inside both matrices (extents checked by the
+                // safe wrapper), and `avx2` is enabled on this function.
+                unsafe {
+                    super::simd::transpose8(
+                        $src.as_ptr().add(r0 * $ld_src + c0), $ld_src,
+                        $dst.as_mut_ptr().add(c0 * $ld_dst + r0), $ld_dst,
+                    )
+                }
+            }
+        }
+    }};
     (@compact $other:ident, $z:ident, $idx:ident, $val:ident) => {
         g::relu_compact($z, $idx, $val)
     };
@@ -260,12 +282,12 @@ macro_rules! isa_entries {
 
 #[cfg(target_arch = "x86_64")]
 isa_entries!(avx512, super::simd::Avx512, [#[target_feature(enable = "avx512f")]],
-    m1 = 1 x 8, wide = 4 x 4 if nv >= 4, narrow = 8 x 1, spmv = 8);
+    m1 = 1 x 8, wide = 4 x 4 if nv >= 4, narrow = 8 x 1, spmv = 8, peak = 24);
 #[cfg(target_arch = "x86_64")]
 isa_entries!(avx2, super::simd::Avx2, [#[target_feature(enable = "avx2,fma")]],
-    m1 = 1 x 8, wide = 2 x 4 if nv >= 4, narrow = 4 x 2, spmv = 8);
+    m1 = 1 x 8, wide = 2 x 4 if nv >= 4, narrow = 4 x 2, spmv = 8, peak = 12);
 isa_entries!(portable, super::simd::Portable, [#[inline(never)]],
-    m1 = 1 x 4, wide = 2 x 2 if nv >= 2, narrow = 2 x 1, spmv = 4);
+    m1 = 1 x 4, wide = 2 x 2 if nv >= 2, narrow = 2 x 1, spmv = 4, peak = 8);
 
 /// Dispatches one call to the variant of `$isa`. The `unsafe` is sound because an [`Isa`]
 /// proves the CPU features (see [`Isa::new`]) and the callers have checked all extents.
@@ -401,6 +423,39 @@ pub fn spmv(
     n: usize,
     y: &mut [f32],
 ) {
+    spmv_impl(isa, set, val, r, ldr, n, None, y);
+}
+
+/// `y[0..n] += alpha * sum_t val[t] * R[idx[t] * ldr .. + n]` over the units `idx` of `set`:
+/// the sum accumulated from zero and scaled once, rounded as [`gemm`] rounds
+/// `C += alpha L R` (a sparse rank update such as `W -= eta d x^T` restricted to the active
+/// samples).
+///
+/// # Panics
+/// As [`spmv`].
+pub fn spmv_scaled(
+    isa: Isa,
+    set: &ActiveSet,
+    val: &[f32],
+    r: &[f32],
+    ldr: usize,
+    n: usize,
+    alpha: f32,
+    y: &mut [f32],
+) {
+    spmv_impl(isa, set, val, r, ldr, n, Some(alpha), y);
+}
+
+fn spmv_impl(
+    isa: Isa,
+    set: &ActiveSet,
+    val: &[f32],
+    r: &[f32],
+    ldr: usize,
+    n: usize,
+    alpha: Option<f32>,
+    y: &mut [f32],
+) {
     assert!(
         n.is_multiple_of(16),
         "spmv: n = {n} is not a multiple of 16"
@@ -416,7 +471,7 @@ pub fn spmv(
         "spmv: rows of the active set exceed R"
     );
     let (ip, vp, rp, yp) = (set.idx.as_ptr(), val.as_ptr(), r.as_ptr(), y.as_mut_ptr());
-    dispatch!(isa, spmv(nnz, ip, vp, rp, ldr, n, yp));
+    dispatch!(isa, spmv(nnz, ip, vp, rp, ldr, n, alpha, yp));
 }
 
 /// `y[o] += sum_{c < k} a[o * lda + c] * x[c]` for `o < m`.
@@ -558,6 +613,39 @@ pub fn transpose(
         "transpose: extents"
     );
     dispatch!(isa, transpose(src, ld_src, rows, cols, dst, ld_dst));
+}
+
+/// The single-core FMA peak of `isa`: `iters` rounds of independent fused multiply-adds on
+/// enough accumulators to hide the FMA latency (24 `zmm`, 12 `ymm`, 8 portable vectors), all in
+/// registers. Returns `(flops, checksum)`: the FLOPs done (multiply and add counted separately)
+/// and a value that depends on every accumulator, so the work cannot be optimised away. Time
+/// it to get GFLOP/s (`kernel-bench` and `nmpc-bench` print it as `peak_gflops`).
+#[must_use]
+pub fn fma_peak(isa: Isa, iters: usize) -> (f64, f32) {
+    let (acc, lanes) = match isa.0 {
+        IsaKind::Avx512 => (24, 16),
+        IsaKind::Avx2 => (12, 8),
+        IsaKind::Portable => (8, 8),
+    };
+    let sum = dispatch!(isa, fma_peak(iters));
+    (2.0 * (iters * acc * lanes) as f64, sum)
+}
+
+/// Measures [`fma_peak`] of `isa`: the best of `reps` timed runs of `iters` rounds, in
+/// GFLOP/s.
+#[must_use]
+pub fn measure_peak_gflops(isa: Isa, iters: usize, reps: usize) -> f64 {
+    let mut best = 0.0f64;
+    let mut sink = 0.0f32;
+    for _ in 0..reps.max(1) {
+        let t = std::time::Instant::now();
+        let (flops, sum) = fma_peak(isa, iters);
+        let s = t.elapsed().as_secs_f64();
+        sink += sum;
+        best = best.max(flops / s / 1e9);
+    }
+    std::hint::black_box(sink);
+    best
 }
 
 /// The reference scalar functions the SIMD activations are built from (for tests).

@@ -116,7 +116,7 @@ impl Simd for Portable {
 }
 
 #[cfg(target_arch = "x86_64")]
-pub(crate) use x86::{Avx2, Avx512, transpose16};
+pub(crate) use x86::{Avx2, Avx512, transpose8, transpose16};
 
 #[cfg(target_arch = "x86_64")]
 mod x86 {
@@ -301,6 +301,42 @@ mod x86 {
                 let mut r = _mm256_rcp_ps(a);
                 r = _mm256_fmadd_ps(r, _mm256_fnmadd_ps(a, r, one), r);
                 _mm256_fmadd_ps(r, _mm256_fnmadd_ps(a, r, one), r)
+            }
+        }
+    }
+
+    /// Transposes one 8 x 8 block: `dst[c * ld_dst + r] = src[r * ld_src + c]`.
+    ///
+    /// # Safety
+    /// `avx` must be available; 8 rows of 8 readable floats at `src` (stride `ld_src`) and 8
+    /// rows of 8 writable floats at `dst` (stride `ld_dst`).
+    #[inline(always)]
+    pub(crate) unsafe fn transpose8(src: *const f32, ld_src: usize, dst: *mut f32, ld_dst: usize) {
+        // SAFETY: the caller's contract above.
+        unsafe {
+            let mut r = [_mm256_setzero_ps(); 8];
+            for (i, v) in r.iter_mut().enumerate() {
+                *v = _mm256_loadu_ps(src.add(i * ld_src));
+            }
+            // Interleave 32-bit lanes of row pairs, then 64-bit pairs, then 128-bit halves.
+            let mut t = [_mm256_setzero_ps(); 8];
+            for i in 0..4 {
+                t[2 * i] = _mm256_unpacklo_ps(r[2 * i], r[2 * i + 1]);
+                t[2 * i + 1] = _mm256_unpackhi_ps(r[2 * i], r[2 * i + 1]);
+            }
+            for i in 0..2 {
+                let (a, b, c, d) = (t[4 * i], t[4 * i + 1], t[4 * i + 2], t[4 * i + 3]);
+                r[4 * i] = _mm256_shuffle_ps::<0x44>(a, c);
+                r[4 * i + 1] = _mm256_shuffle_ps::<0xEE>(a, c);
+                r[4 * i + 2] = _mm256_shuffle_ps::<0x44>(b, d);
+                r[4 * i + 3] = _mm256_shuffle_ps::<0xEE>(b, d);
+            }
+            for i in 0..4 {
+                t[i] = _mm256_permute2f128_ps::<0x20>(r[i], r[4 + i]);
+                t[4 + i] = _mm256_permute2f128_ps::<0x31>(r[i], r[4 + i]);
+            }
+            for (i, v) in t.iter().enumerate() {
+                _mm256_storeu_ps(dst.add(i * ld_dst), *v);
             }
         }
     }

@@ -103,6 +103,17 @@ fn spmv_matches_dense_product_over_active_units() {
                     "{isa:?} {rows}x{n} [{j}]: {got} vs {w}"
                 );
             }
+            // The scaled form: y0 + alpha * (the same sum).
+            let alpha = -0.37f32;
+            let mut y = y0.clone();
+            spmv_scaled(isa, &set, set.values(), &r, ldr, n, alpha, &mut y);
+            for (j, (&got, &w)) in y.iter().zip(&want).enumerate() {
+                let w = f64::from(y0[j]) + f64::from(alpha) * (w - f64::from(y0[j]));
+                assert!(
+                    close(got, w, 1e-5),
+                    "{isa:?} {rows}x{n} scaled [{j}]: {got} vs {w}"
+                );
+            }
         }
     }
 }
@@ -254,5 +265,59 @@ fn elementwise_kernels_and_transpose() {
         let mut g = [1.0f32, 2.0, 3.0, 4.0];
         relu_mask(isa, &mut g, &[1.0, -1.0, f32::NAN, 0.0]);
         assert_eq!(g, [1.0, 0.0, 3.0, 0.0]);
+    }
+}
+
+#[test]
+fn transpose_at_the_online_shapes_on_all_variants() {
+    // The gather of the online trainer: 16 x 320 sample-major into 320 x 16 and back, and a
+    // block count that is odd in 8 x 8 blocks (AVX2) and in 16 x 16 blocks (AVX-512).
+    let mut rng = SplitMix64::new(21);
+    for &(rows, cols, ls, ld) in &[
+        (16usize, 320usize, 320usize, 16usize),
+        (320, 16, 16, 320),
+        (48, 80, 96, 64),
+    ] {
+        let src = rand_vec(&mut rng, rows * ls);
+        for isa in Isa::available() {
+            let mut dst = vec![f32::NAN; cols * ld];
+            transpose(isa, &src, ls, rows, cols, &mut dst, ld);
+            for c in 0..cols {
+                for r in 0..rows {
+                    assert_eq!(dst[c * ld + r], src[r * ls + c], "{isa:?} ({r}, {c})");
+                }
+                // Past the extent the destination is untouched.
+                assert!(dst[c * ld + rows..(c + 1) * ld].iter().all(|v| v.is_nan()));
+            }
+        }
+    }
+}
+
+#[test]
+fn fma_peak_computes_its_recurrence() {
+    // Accumulator i starts at i * 1e-3 and takes v = v * a + b; every lane of a vector holds
+    // the same value, so the checksum is lanes * sum_i v_i.
+    let iters = 1000;
+    for isa in Isa::available() {
+        let (flops, sum) = fma_peak(isa, iters);
+        let (acc, lanes) = match isa.kind() {
+            IsaKind::Avx512 => (24usize, 16usize),
+            IsaKind::Avx2 => (12, 8),
+            IsaKind::Portable => (8, 8),
+        };
+        assert_eq!(flops, 2.0 * (iters * acc * lanes) as f64, "{isa:?}");
+        let (a, b) = (f64::from(0.999_9f32), f64::from(1e-4f32));
+        let want: f64 = (0..acc)
+            .map(|i| {
+                let mut v = f64::from(i as f32 * 1e-3);
+                for _ in 0..iters {
+                    v = v * a + b;
+                }
+                v
+            })
+            .sum::<f64>()
+            * lanes as f64;
+        assert!(close(sum, want, 1e-4), "{isa:?}: {sum} vs {want}");
+        assert!(measure_peak_gflops(isa, 1000, 2) > 0.0);
     }
 }

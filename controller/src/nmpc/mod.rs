@@ -994,6 +994,13 @@ impl Nmpc {
         self.online.train()
     }
 
+    /// The online model's dense reference route ([`OnlineModel::set_dense_reference`]), the
+    /// baseline of `nmpc-bench --baseline`.
+    #[doc(hidden)]
+    pub fn set_online_dense_reference(&mut self, on: bool) {
+        self.online.set_dense_reference(on);
+    }
+
     /// [`Self::prepare`] then [`Self::solve`]; call [`Self::learn`] after sending the command.
     ///
     /// # Errors

@@ -224,3 +224,169 @@ fn waits_for_a_full_batch_resets_and_recovers_from_divergence() {
     );
     assert_eq!(off.train().outcome, TrainOutcome::Disabled);
 }
+
+/// Max absolute difference of every parameter of `a` against `b`, relative to `b`'s largest
+/// magnitude (at least 1).
+fn param_err(a: &[Vec<f64>; 6], b: &[Vec<f64>; 6]) -> f64 {
+    let mut worst = 0.0f64;
+    for k in 0..6 {
+        let scale = b[k].iter().fold(1.0f64, |m, &x| m.max(x.abs()));
+        let err = a[k]
+            .iter()
+            .zip(&b[k])
+            .fold(0.0f64, |m, (&x, &y)| m.max((x - y).abs()));
+        worst = worst.max(err / scale);
+    }
+    worst
+}
+
+#[test]
+fn random_batches_over_ten_loops_equal_the_f64_reference() {
+    // The optimised route (padding skipped in the first layer, sparse W1 update) against
+    // plain f64 SGD loop by loop on the same batches: a small ring that wraps, a reset in the
+    // middle, garbage in the padding of the pushed inputs, several pushes between trainings.
+    let mut rng = SplitMix64::new(13);
+    for isa in Isa::available() {
+        let c = OnlineConfig {
+            buffer_len: 48,
+            ..cfg(BatchSelection::Random, 10, 0.05)
+        };
+        let mut m = OnlineModel::new(N_U, N_HIST, N_OUT, &c, isa);
+        let mut trained = 0;
+        for tick in 0..30 {
+            if tick == 17 {
+                m.reset();
+            }
+            for _ in 0..1 + tick % 3 {
+                let (mut x, t) = random_sample(&m, &mut rng);
+                x[N_U] = 7.0;
+                x[m.input_len() - 1] = -3.0;
+                m.push_sample(&x, &t);
+            }
+            if m.samples() < 16 {
+                assert_eq!(m.train().outcome, TrainOutcome::Waiting);
+                continue;
+            }
+            let mut r = RefH::from_model(&m);
+            let mut probe = m.clone();
+            let (inp, op) = (m.inp, m.op);
+            let mut losses = Vec::new();
+            for _ in 0..10 {
+                probe.draw_batch();
+                let bx: Vec<Vec<f64>> = probe.slots[..16]
+                    .iter()
+                    .map(|&s| to64(&m.ring_x[s * inp..(s + 1) * inp]))
+                    .collect();
+                let bt: Vec<Vec<f64>> = probe.slots[..16]
+                    .iter()
+                    .map(|&s| to64(&m.ring_t[s * op..(s + 1) * op]))
+                    .collect();
+                losses.push(r.loss(&bx, &bt, N_OUT));
+                r.sgd_step(&bx, &bt, N_OUT, 0.05, 0.05);
+            }
+            let st = m.train();
+            assert_eq!(st.outcome, TrainOutcome::Trained);
+            assert!(
+                (f64::from(st.loss_first) - losses[0]).abs() <= 1e-5 * losses[0].max(1.0)
+                    && (f64::from(st.loss_last) - losses[9]).abs() <= 1e-5 * losses[9].max(1.0),
+                "{isa:?} tick {tick}: losses {st:?} vs {losses:?}"
+            );
+            let e = param_err(&RefH::from_model(&m).w, &r.w);
+            assert!(
+                e < 1e-5,
+                "{isa:?} tick {tick}: parameters vs f64 reference {e}"
+            );
+            // The padding of the stored inputs is zero, and so are W1's padding columns.
+            let w1 = m.parameters()[0];
+            for o in 0..m.hidden_len() {
+                assert!(
+                    w1[o * inp + N_U..o * inp + m.history_offset()]
+                        .iter()
+                        .all(|&v| v == 0.0)
+                );
+                assert!(
+                    w1[o * inp + m.history_offset() + N_HIST..(o + 1) * inp]
+                        .iter()
+                        .all(|&v| v == 0.0)
+                );
+            }
+            trained += 1;
+        }
+        assert!(trained > 10);
+    }
+}
+
+/// Max absolute difference of two parameter sets, layer by layer.
+fn layer_diffs(a: &[Vec<f64>; 6], b: &[Vec<f64>; 6]) -> [f64; 6] {
+    std::array::from_fn(|k| {
+        a[k].iter()
+            .zip(&b[k])
+            .fold(0.0f64, |m, (&x, &y)| m.max((x - y).abs()))
+    })
+}
+
+#[test]
+fn sparse_route_equals_the_dense_route() {
+    // The default route for random batches (padding skipped in the first layer, W1 updated
+    // by spmv over the active samples) against the dense route of before (full-width GEMMs),
+    // one train() at a time from the same state on every kernel variant: the two may differ
+    // by rounding only, far below what one train() moves each layer (a dropped sample or a
+    // wrong row would be of the order of the move itself). Then both run 40 ticks apart and
+    // stay together.
+    let mut rng = SplitMix64::new(14);
+    for isa in Isa::available() {
+        let c = OnlineConfig {
+            buffer_len: 64,
+            ..cfg(BatchSelection::Random, 10, 0.05)
+        };
+        let mut m = OnlineModel::new(N_U, N_HIST, N_OUT, &c, isa);
+        let mut apart = m.clone();
+        apart.set_dense_reference(true);
+        let mut checked = 0;
+        for tick in 0..40 {
+            let (mut x, t) = random_sample(&m, &mut rng);
+            x[N_U] = 5.0;
+            x[m.input_len() - 1] = -2.0;
+            m.push_sample(&x, &t);
+            apart.push_sample(&x, &t);
+            if m.samples() < 16 {
+                continue;
+            }
+            let before = RefH::from_model(&m).w;
+            let mut dense = m.clone();
+            dense.set_dense_reference(true);
+            let (s, d) = (m.train(), dense.train());
+            assert_eq!(s.outcome, TrainOutcome::Trained, "{isa:?} tick {tick}");
+            assert_eq!(d.outcome, TrainOutcome::Trained, "{isa:?} tick {tick}");
+            let close = |a: f32, b: f32| f64::from((a - b).abs()) <= 1e-5 * f64::from(b).max(1.0);
+            assert!(
+                close(s.loss_first, d.loss_first) && close(s.loss_last, d.loss_last),
+                "{isa:?} tick {tick}: losses {s:?} vs {d:?}"
+            );
+            let (ws, wd) = (RefH::from_model(&m).w, RefH::from_model(&dense).w);
+            let moved = layer_diffs(&wd, &before);
+            let err = layer_diffs(&ws, &wd);
+            for k in 0..6 {
+                assert!(
+                    moved[k] > 0.0,
+                    "{isa:?} tick {tick}: layer {k} did not move"
+                );
+                assert!(
+                    err[k] <= 1e-3 * moved[k],
+                    "{isa:?} tick {tick}: layer {k} sparse vs dense {} (moved {})",
+                    err[k],
+                    moved[k]
+                );
+            }
+            apart.train();
+            checked += 1;
+        }
+        assert!(checked > 20);
+        let (ws, wd) = (RefH::from_model(&m).w, RefH::from_model(&apart).w);
+        let e = param_err(&ws, &wd);
+        assert!(
+            e < 1e-4,
+            "{isa:?}: {checked} ticks apart, sparse vs dense {e}"
+        );
+    }
+}
