@@ -25,10 +25,17 @@
 //! through it and the accumulated `sum D1` is applied to `W1` once at the end: exact algebra,
 //! 7.7 instead of 18 MFLOP per tick at the paper's sizes. [`BatchSelection::Random`] redraws
 //! the batch every loop and takes the direct route, with two exact savings on the first layer
-//! (which is 13 of its 19 MFLOP): the forward product skips the zero padding of the input,
-//! and the update `W1 -= eta D1 X^T` skips the zeros of `D1` (`D1 = 0` wherever `Z1 <= 0`),
-//! one [`kernels::spmv_scaled`] per row of `W1` over the samples where that
-//! unit was active.
+//! (which is 12 of its 18 MFLOP): the forward product skips the zero padding of the input
+//! (300 of 320 columns at h = 20, N = 10), and, except with AVX-512, the update
+//! `W1 -= eta D1 X^T` skips the zeros of `D1` (`D1 = 0` wherever `Z1 <= 0`): one
+//! [`kernels::spmv_scaled`] per row of `W1` over the samples where that unit was active. The
+//! sparse update streams each active sample's input row once per unit, one FMA per load,
+//! where the dense product reuses every load over a register tile of `W1` rows (4 x 4 vectors
+//! with AVX-512), so it only pays where the tile is narrow. Measured with `nmpc-bench
+//! --baseline` (the dense route beside, interleaved, same inputs) on an AMD EPYC (Zen 5,
+//! family 26) shared with other builds, online phase at h20 j128 N10: AVX2 0.160 against
+//! 0.165 ms (1.03x; h10 j64 N5 1.06x), AVX-512 with the sparse update 0.118 against 0.112 ms
+//! (0.95x), hence dense there. Both routes are tested against each other on every variant.
 //!
 //! Not done (an idea, not measured): a Gram route for random batches. The draws do not depend
 //! on the weights, so all batches of a tick could be drawn first and every `Z1_k` computed from
@@ -140,6 +147,9 @@ pub struct OnlineModel {
     /// Random batches take the dense route of before issue 15 (see
     /// [`OnlineModel::set_dense_reference`]).
     dense_reference: bool,
+    /// Random batches update `W1` by [`OnlineModel::sparse_w1_update`] (else one dense
+    /// product): on by default except with AVX-512 (see module docs).
+    sparse_update: bool,
 }
 
 /// Each row `i < rows` of `z` (stride `ld`, `n` columns) set to `b[i]`.
@@ -221,6 +231,7 @@ impl OnlineModel {
             active: ActiveSet::new(bp),
             active_d: z(bp),
             dense_reference: false,
+            sparse_update: !matches!(isa.kind(), kernels::IsaKind::Avx512),
         };
         m.reset();
         m
@@ -284,6 +295,14 @@ impl OnlineModel {
     #[doc(hidden)]
     pub fn set_dense_reference(&mut self, on: bool) {
         self.dense_reference = on;
+    }
+
+    /// Whether random batches update `W1` sparsely ([`kernels::spmv_scaled`] over the active
+    /// samples of each row) rather than by one dense product; the default depends on the
+    /// kernel variant (module docs). For tests and benchmarks.
+    #[doc(hidden)]
+    pub fn set_sparse_w1_update(&mut self, on: bool) {
+        self.sparse_update = on;
     }
 
     /// Whether online learning is enabled.
@@ -663,7 +682,7 @@ impl OnlineModel {
                         status.loss_first = loss;
                     }
                     status.loss_last = loss;
-                    if self.dense_reference {
+                    if self.dense_reference || !self.sparse_update {
                         kernels::gemm(
                             isa,
                             hidp,

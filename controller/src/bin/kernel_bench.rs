@@ -4,7 +4,9 @@
 //! Each line: `kernel`, `shape`, `simd`, `ns` (median of 201 runs of a batch of calls),
 //! `gflops` (dense FLOPs per second). Weights and operands stay in cache between calls, as
 //! they do in the tick. The first line of each variant is `fma_peak`: independent FMAs on
-//! register accumulators, the single-core limit the other lines compare with.
+//! register accumulators, the single-core limit the other lines compare with (the portable one
+//! is not fused and is no limit). The second is `online_train`: one `OnlineModel::train` at
+//! h = 20, N = 10 with the variant's default route, its dense-equivalent GFLOP/s.
 
 use std::time::Instant;
 
@@ -56,7 +58,7 @@ fn peak_line(isa: Isa) {
     };
     let gf = kernels::measure_peak_gflops(isa, 200_000, 20);
     println!(
-        "{{\"kernel\":\"fma_peak\",\"shape\":\"{accumulators} accumulators in registers\",\"simd\":\"{:?}\",\"gflops\":{gf:.1}}}",
+        "{{\"kernel\":\"fma_peak\",\"shape\":\"{accumulators} accumulators\",\"simd\":\"{:?}\",\"gflops\":{gf:.1}}}",
         isa.kind()
     );
 }
@@ -92,12 +94,17 @@ fn online_train(isa: Isa, rng: &mut SplitMix64) {
         })
         .collect();
     ns.sort_by(f64::total_cmp);
+    // Dense-equivalent FLOPs, as `nmpc-bench` counts them (multiply and add separately; the
+    // input padding and the zeros the sparse W1 update skips not counted as saved): per loop
+    // layers 2 and 3 forward, backward and update, and the first layer forward and update.
+    let (hid, inp, no, b) = (64.0, 300.0, 30.0, 16.0);
+    let per_loop = 6.0 * hid * hid * b + 6.0 * no * hid * b + 4.0 * hid * inp * b;
     line(
         "online_train",
         "h20 N10 hid64 B16 L10 random",
         isa,
         ns[200],
-        0.0,
+        10.0 * per_loop,
     );
 }
 

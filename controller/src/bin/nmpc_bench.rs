@@ -4,6 +4,7 @@
 //! ```text
 //! cargo run --release -p controller --bin nmpc-bench -- --json [--ticks 1000] [--warmup 200]
 //!     [--simd auto|avx512|avx2|portable] [--study warm-start] [--only h,j,N] [--baseline]
+//!     [--sparse-w1 on|off]
 //! ```
 //!
 //! Default output: one JSON line per configuration with the keys of the issue (`h, j, N,
@@ -20,7 +21,8 @@
 //! `--baseline` runs a second controller beside each one, fed the same inputs, the two
 //! alternating tick by tick, whose online model takes the dense route of before issue 15
 //! (`OnlineModel::set_dense_reference`), and adds its `dense_online_ms_*`, `dense_tick_ms_*`
-//! and the median ratios `online_speedup`, `tick_speedup` to the line.
+//! and the median ratios `online_speedup`, `tick_speedup` to the line. `--sparse-w1 on|off`
+//! overrides the kernel variant's default `W1` update route (`OnlineModel`'s module docs).
 //!
 //! `--study warm-start` instead compares cold and warm starts on identical problems: the
 //! random h=20 j=128 N=10 model on a synthetic trajectory, and the synthetic flow model
@@ -45,6 +47,7 @@ struct Args {
     study: Option<String>,
     only: Option<(usize, usize, usize)>,
     baseline: bool,
+    sparse_w1: Option<bool>,
 }
 
 fn parse_args() -> Result<Args> {
@@ -56,12 +59,20 @@ fn parse_args() -> Result<Args> {
         study: None,
         only: None,
         baseline: false,
+        sparse_w1: None,
     };
     let mut it = std::env::args().skip(1);
     while let Some(arg) = it.next() {
         match arg.as_str() {
             "--json" => a.json = true,
             "--baseline" => a.baseline = true,
+            "--sparse-w1" => {
+                a.sparse_w1 = match it.next().context("--sparse-w1 needs on|off")?.as_str() {
+                    "on" => Some(true),
+                    "off" => Some(false),
+                    other => bail!("unknown --sparse-w1 {other}"),
+                }
+            }
             "--ticks" => a.ticks = it.next().context("--ticks needs a value")?.parse()?,
             "--warmup" => a.warmup = it.next().context("--warmup needs a value")?.parse()?,
             "--simd" => {
@@ -170,6 +181,9 @@ fn bench(h: usize, j: usize, n: usize, args: &Args, peak: f64) -> Result<String>
     // Controller 0 as configured; with --baseline, controller 1 takes the online model's
     // dense reference route, fed the same inputs, the two alternating tick by tick.
     let mut ctl = vec![Nmpc::new(&cfg, &w)?];
+    if let Some(on) = args.sparse_w1 {
+        ctl[0].set_online_sparse_w1_update(on);
+    }
     if args.baseline {
         let mut b = Nmpc::new(&cfg, &w)?;
         b.set_online_dense_reference(true);

@@ -619,7 +619,9 @@ pub fn transpose(
 /// enough accumulators to hide the FMA latency (24 `zmm`, 12 `ymm`, 8 portable vectors), all in
 /// registers. Returns `(flops, checksum)`: the FLOPs done (multiply and add counted separately)
 /// and a value that depends on every accumulator, so the work cannot be optimised away. Time
-/// it to get GFLOP/s (`kernel-bench` and `nmpc-bench` print it as `peak_gflops`).
+/// it to get GFLOP/s (`kernel-bench` and `nmpc-bench` print it as `peak_gflops`). The
+/// portable figure is no ceiling: its multiply and add are not fused, and on the Zen 5 of the
+/// benchmarks it measured 25 GFLOP/s where the portable GEMMs of the online phase reached 49.
 #[must_use]
 pub fn fma_peak(isa: Isa, iters: usize) -> (f64, f32) {
     let (acc, lanes) = match isa.0 {

@@ -1001,6 +1001,12 @@ impl Nmpc {
         self.online.set_dense_reference(on);
     }
 
+    /// [`OnlineModel::set_sparse_w1_update`], for `nmpc-bench --sparse-w1`.
+    #[doc(hidden)]
+    pub fn set_online_sparse_w1_update(&mut self, on: bool) {
+        self.online.set_sparse_w1_update(on);
+    }
+
     /// [`Self::prepare`] then [`Self::solve`]; call [`Self::learn`] after sending the command.
     ///
     /// # Errors

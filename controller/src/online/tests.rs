@@ -242,16 +242,17 @@ fn param_err(a: &[Vec<f64>; 6], b: &[Vec<f64>; 6]) -> f64 {
 
 #[test]
 fn random_batches_over_ten_loops_equal_the_f64_reference() {
-    // The optimised route (padding skipped in the first layer, sparse W1 update) against
+    // The optimised route (padding skipped in the first layer, W1 updated dense or sparse) against
     // plain f64 SGD loop by loop on the same batches: a small ring that wraps, a reset in the
     // middle, garbage in the padding of the pushed inputs, several pushes between trainings.
     let mut rng = SplitMix64::new(13);
-    for isa in Isa::available() {
+    for (isa, sparse) in Isa::available().flat_map(|i| [(i, false), (i, true)]) {
         let c = OnlineConfig {
             buffer_len: 48,
             ..cfg(BatchSelection::Random, 10, 0.05)
         };
         let mut m = OnlineModel::new(N_U, N_HIST, N_OUT, &c, isa);
+        m.set_sparse_w1_update(sparse);
         let mut trained = 0;
         for tick in 0..30 {
             if tick == 17 {
@@ -340,6 +341,8 @@ fn sparse_route_equals_the_dense_route() {
             ..cfg(BatchSelection::Random, 10, 0.05)
         };
         let mut m = OnlineModel::new(N_U, N_HIST, N_OUT, &c, isa);
+        // The sparse W1 update on every variant, whatever the variant's default.
+        m.set_sparse_w1_update(true);
         let mut apart = m.clone();
         apart.set_dense_reference(true);
         let mut checked = 0;
