@@ -36,6 +36,9 @@
 //! family 26) shared with other builds, online phase at h20 j128 N10: AVX2 0.160 against
 //! 0.165 ms (1.03x; h10 j64 N5 1.06x), AVX-512 with the sparse update 0.118 against 0.112 ms
 //! (0.95x), hence dense there. Both routes are tested against each other on every variant.
+//! Against the build before these changes (commit 9f69aad, whose AVX2 transpose was scalar),
+//! same machine, alternating runs: online phase AVX2 0.158 against 0.182 to 0.187 ms at h20
+//! j128 N10 and 0.098 against 0.120 to 0.125 ms at h10 j64 N5; AVX-512 1.01x and 1.04x.
 //!
 //! Not done (an idea, not measured): a Gram route for random batches. The draws do not depend
 //! on the weights, so all batches of a tick could be drawn first and every `Z1_k` computed from

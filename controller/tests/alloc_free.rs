@@ -3,6 +3,7 @@
 
 use controller::config::{
     BatchSelection, ControllerConfig, Gear, GearConfig, GearSearch, OutputRule, PidConfig,
+    SimdChoice,
 };
 use controller::model::{ModelMeta, SsmpWeights};
 use controller::nmpc::{Nmpc, Reference, TickInput};
@@ -52,23 +53,35 @@ fn run(
 
 #[test]
 fn thousand_ticks_allocate_nothing() {
+    // The portable kernels take the sparse W1 update of random batches on every machine
+    // (AVX-512 takes the dense one, see `controller::online`).
     let variants = [
         (
             BatchSelection::Latest,
             GearSearch::AfterGd,
             false,
             OutputRule::Mean,
+            SimdChoice::Auto,
         ),
         (
             BatchSelection::Random,
             GearSearch::PerGear,
             true,
             OutputRule::First,
+            SimdChoice::Auto,
+        ),
+        (
+            BatchSelection::Random,
+            GearSearch::AfterGd,
+            false,
+            OutputRule::Mean,
+            SimdChoice::Portable,
         ),
     ];
-    for (sel, search, warm, output) in variants {
+    for (sel, search, warm, output, simd) in variants {
         let (h, n, j) = (20, 10, 128);
         let mut cfg = ControllerConfig::for_dims(h, n, j);
+        cfg.simd = simd;
         cfg.online.batch_selection = sel;
         cfg.nmpc.gear_search = search;
         cfg.nmpc.warm_start = warm;
@@ -85,7 +98,7 @@ fn thousand_ticks_allocate_nothing() {
             testkit::counted(|| run(&mut c, 1000, next, &mut rng, &r_pos, &r_vel));
         assert_eq!(
             allocations, 0,
-            "{sel:?} {search:?}: {allocations} allocations in 1000 ticks"
+            "{sel:?} {search:?} {simd:?}: {allocations} allocations in 1000 ticks"
         );
     }
     let pid_cfg = PidConfig {
