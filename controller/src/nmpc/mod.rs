@@ -1076,6 +1076,19 @@ impl Nmpc {
         self.online.train()
     }
 
+    /// The online model's dense reference route ([`OnlineModel::set_dense_reference`]), the
+    /// baseline of `nmpc-bench --baseline`.
+    #[doc(hidden)]
+    pub fn set_online_dense_reference(&mut self, on: bool) {
+        self.online.set_dense_reference(on);
+    }
+
+    /// [`OnlineModel::set_sparse_w1_update`], for `nmpc-bench --sparse-w1`.
+    #[doc(hidden)]
+    pub fn set_online_sparse_w1_update(&mut self, on: bool) {
+        self.online.set_sparse_w1_update(on);
+    }
+
     /// [`Self::prepare`] then [`Self::solve`]; call [`Self::learn`] after sending the command.
     ///
     /// # Errors
