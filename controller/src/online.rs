@@ -24,9 +24,15 @@
 //! `Z1' = Z1 - eta D1 (X^T X)`, where the Gram matrix `X^T X` is `B x B`. The loops update `Z1`
 //! through it and the accumulated `sum D1` is applied to `W1` once at the end: exact algebra,
 //! 7.7 instead of 18 MFLOP per tick at the paper's sizes. [`BatchSelection::Random`] redraws
-//! the batch every loop and takes the direct route, with two exact savings on the first layer
-//! (which is 12 of its 18 MFLOP): the forward product skips the zero padding of the input
-//! (300 of 320 columns at h = 20, N = 10), and, except with AVX-512, the update
+//! the batch every loop and takes the direct route. Two savings on the first layer (which is
+//! 12 of its 18 MFLOP), exact up to rounding order, are built and tested but off by default
+//! ([`OnlineModel::set_dense_reference`]`(false)`, `nmpc-bench --sparse-w1 on`): they change
+//! the order of the sums, and the closed loop amplifies rounding: the demo task's boom
+//! oscillation while held went from 0.179 to 0.202 deg (AVX-512) and from 0.156 to 0.213 deg
+//! (AVX2), over the 0.2 deg the control issue allows, for 3 % of the online phase. With them
+//! off every kernel variant computes what it did before them, bit for bit (the AVX2 transpose
+//! below moves data only). The savings: the forward product skips the zero padding of the
+//! input (300 of 320 columns at h = 20, N = 10), and the update
 //! `W1 -= eta D1 X^T` skips the zeros of `D1` (`D1 = 0` wherever `Z1 <= 0`): one
 //! [`kernels::spmv_scaled`] per row of `W1` over the samples where that unit was active. The
 //! sparse update streams each active sample's input row once per unit, one FMA per load,
@@ -233,7 +239,8 @@ impl OnlineModel {
             rowsum: z(hidp.max(op)),
             active: ActiveSet::new(bp),
             active_d: z(bp),
-            dense_reference: false,
+            // The dense route whole (padding included) by default: see the module docs.
+            dense_reference: true,
             sparse_update: !matches!(isa.kind(), kernels::IsaKind::Avx512),
         };
         m.reset();
@@ -294,7 +301,7 @@ impl OnlineModel {
     /// first layer over the whole padded input and `W1 -= eta_w D1 X^T` as one dense product.
     /// The same arithmetic up to rounding order as the default (padding skipped, sparse `W1`
     /// update); kept as the baseline of `nmpc-bench --online dense` and of the equivalence
-    /// test. Off by default.
+    /// test. On by default (see module docs).
     #[doc(hidden)]
     pub fn set_dense_reference(&mut self, on: bool) {
         self.dense_reference = on;

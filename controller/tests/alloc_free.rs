@@ -53,8 +53,8 @@ fn run(
 
 #[test]
 fn thousand_ticks_allocate_nothing() {
-    // The portable kernels take the sparse W1 update of random batches on every machine
-    // (AVX-512 takes the dense one, see `controller::online`).
+    // The third variant runs the sparse W1 update of random batches (off by default, see
+    // `controller::online`) on the portable kernels, which every machine has.
     let variants = [
         (
             BatchSelection::Latest,
@@ -92,6 +92,11 @@ fn thousand_ticks_allocate_nothing() {
         }
         let w = SsmpWeights::random(ModelMeta::new(h, n, j, 20), 3);
         let mut c = Nmpc::new(&cfg, &w).unwrap();
+        if simd == SimdChoice::Portable {
+            // The padding skip and the sparse W1 update (off by default, see `online`).
+            c.set_online_dense_reference(false);
+            c.set_online_sparse_w1_update(true);
+        }
         let r_pos: Vec<f32> = (0..3 * n).map(|i| [0.5, -0.2, 0.4][i % 3]).collect();
         let r_vel = vec![0.0f32; 3 * n];
         let mut rng = SplitMix64::new(1);

@@ -18,8 +18,9 @@
 //! `online` = [`Nmpc::learn`] (10 SGD loops, batch 16, the configured batch selection: random
 //! by default); `tick` = all three.
 //!
-//! `--baseline` runs a second controller beside each one, fed the same inputs, the two
-//! alternating tick by tick, whose online model takes the dense route of before issue 15
+//! `--baseline` turns the online model's first-layer savings on in the measured controller
+//! (off by default) and runs a second controller beside it, fed the same inputs, the two
+//! alternating tick by tick, whose online model takes the default dense route
 //! (`OnlineModel::set_dense_reference`), and adds its `dense_online_ms_*`, `dense_tick_ms_*`
 //! and the median ratios `online_speedup`, `tick_speedup` to the line. `--sparse-w1 on|off`
 //! overrides the kernel variant's default `W1` update route (`OnlineModel`'s module docs).
@@ -183,8 +184,15 @@ fn bench(h: usize, j: usize, n: usize, args: &Args, peak: f64) -> Result<String>
     let mut ctl = vec![Nmpc::new(&cfg, &w)?];
     if let Some(on) = args.sparse_w1 {
         ctl[0].set_online_sparse_w1_update(on);
+        // AVX-512 defaults to the whole dense route; the sparse update needs it off.
+        if on {
+            ctl[0].set_online_dense_reference(false);
+        }
     }
     if args.baseline {
+        // The route under test: the padding skip (and the sparse W1 update where the variant
+        // takes it), off by default (controller::online module docs).
+        ctl[0].set_online_dense_reference(false);
         let mut b = Nmpc::new(&cfg, &w)?;
         b.set_online_dense_reference(true);
         ctl.push(b);
