@@ -194,6 +194,18 @@ type LoopResult = (
     Option<String>,
 );
 
+/// What the operator types to reset this gateway: over the link when it is enabled (the
+/// station's config is the same file on the bench), else `gateway run --reset`.
+#[must_use]
+pub fn reset_command(cfg: &GatewayConfig) -> String {
+    match (&cfg.source.path, cfg.link.enabled) {
+        (Some(p), true) => format!("gateway remote --config {} mode reset", p.display()),
+        (None, true) => "gateway remote --config <station config> mode reset".into(),
+        (Some(p), false) => format!("gateway run --config {} --reset", p.display()),
+        (None, false) => "gateway run --config <config> --reset".into(),
+    }
+}
+
 /// `gateway run`: the real-time gateway until SIGINT/SIGTERM (or `opts.duration`). The loop
 /// runs on a thread of its own (the one that gets the real-time priority); the MCAP writer and
 /// the netlink watcher stay at normal priority.
@@ -272,7 +284,7 @@ pub fn run(
     let writer = if cfg.logging.enabled {
         let dir = cfg.resolve_path(&cfg.logging.dir);
         let path = logging::log_path(&dir, "gateway");
-        let w = LogWriter::create_guarded(
+        let w = LogWriter::create_rotating(
             LogOptions {
                 path,
                 compression: cfg.logging.compression,
@@ -293,6 +305,7 @@ pub fn run(
                 },
             },
             cfg.logging.min_free_bytes(),
+            cfg.logging.rotation(),
         )?;
         tracing::info!(path = %w.path().display(), "MCAP log");
         Some(w)
@@ -310,6 +323,7 @@ pub fn run(
         None
     };
     let live_sink = live.as_ref().map(LiveServer::sink);
+    let (journal, journal_thread) = gateway_core::journal::Journal::start(reset_command(cfg))?;
     let stop = Arc::new(AtomicBool::new(false));
     let sim = if cfg.transport.kind == TransportKind::InProcess {
         Some(gateway_core::sim::sim_tables(cfg)?)
@@ -352,7 +366,7 @@ pub fn run(
                 if state.failed() {
                     tracing::error!(file = %state_path.display(), "the safety state file cannot be written: coming up faulted (state_file)");
                 }
-                let mut io = RtIo { transport, link, log: sink, live: live_sink, state: Some(state) };
+                let mut io = RtIo { transport, link, log: sink, live: live_sink, state: Some(state), journal: Some(journal) };
                 let mut out = Outputs::new(4096);
                 let mut stats = RtStats::default();
                 let signal = rt::shutdown_signal()?;
@@ -389,6 +403,8 @@ pub fn run(
     let joined = loop_thread
         .join()
         .map_err(|_| GatewayError::Io(std::io::Error::other("the loop thread panicked")))?;
+    // The loop's journal handle is gone with it: the thread writes what is queued and ends.
+    let _ = journal_thread.join();
     stop.store(true, std::sync::atomic::Ordering::Relaxed);
     let live = live.map(LiveServer::finish);
     let (gw, stats, transport, link, exit, state_write_error) = match joined {
@@ -634,6 +650,7 @@ pub fn remote(
                     None => any,
                 };
                 let beat = *heartbeat || cfg.link.peer.is_none();
+                let reset = reset_command(cfg);
                 let mut st = Station::new(&cfg.link, &key, gateway, bind)?;
                 let signal = rt::shutdown_signal()?;
                 tokio::pin!(signal);
@@ -662,9 +679,9 @@ pub fn remote(
                                 last_rx = tokio::time::Instant::now();
                                 let mut out = stdout.lock();
                                 if *json {
-                                    let _ = writeln!(out, "{}", remote::telemetry_json(&t, &p));
+                                    let _ = writeln!(out, "{}", remote::telemetry_json(&t, &p, &reset));
                                 } else {
-                                    let _ = writeln!(out, "{}", remote::format_telemetry(&t));
+                                    let _ = writeln!(out, "{}", remote::format_telemetry(&t, &reset));
                                 }
                                 let _ = out.flush();
                                 n += 1;
@@ -680,6 +697,180 @@ pub fn remote(
         }
         Ok(())
     })
+}
+
+/// One log file as `gateway log-info DIR` lists it.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct LogFileInfo {
+    /// File name.
+    pub file: String,
+    /// Log time of the first message, UNIX ns (0: no message).
+    pub start_unix_ns: u64,
+    /// Last minus first message log time, s.
+    pub duration_s: f64,
+    /// Messages read.
+    pub messages: u64,
+    /// Faults latched when the file started (a rotated file: its `log_part` record).
+    pub faults_at_start: Vec<String>,
+    /// Faults tripped in the file, in order, once each (`not_armed` ones marked so).
+    pub faults: Vec<String>,
+    /// The run-mode controller: `[controller] mode` of the recorded config (`controller`
+    /// metadata of a demo), with the model hash's first 12 digits for the NMPC.
+    pub controller: String,
+    /// How the file ends: `clean` (summary metadata), `rotated` (continues in `next`),
+    /// `stopped` (the free-space guard), `cut` (no summary section: killed, power cut) or
+    /// `unreadable: …`.
+    pub end: String,
+    /// The file this one continues in (rotation).
+    pub next: Option<String>,
+}
+
+/// `gateway log-info DIR`: every `*.mcap` of this gateway in `dir` (not recursive), oldest
+/// first, with duration, faults and the controller; files of other programs are listed as
+/// unreadable, never skipped silently.
+///
+/// # Errors
+/// `dir` cannot be read.
+pub fn log_dir_info(dir: &Path) -> Result<Vec<LogFileInfo>, GatewayError> {
+    let mut files: Vec<PathBuf> = std::fs::read_dir(dir)
+        .map_err(|e| gateway_core::error::context(dir.display(), e))?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.extension().is_some_and(|x| x == "mcap") && p.is_file())
+        .collect();
+    files.sort();
+    let mut out: Vec<LogFileInfo> = files.iter().map(|p| log_file_info(p)).collect();
+    out.sort_by(|a, b| (a.start_unix_ns, &a.file).cmp(&(b.start_unix_ns, &b.file)));
+    Ok(out)
+}
+
+fn log_file_info(path: &Path) -> LogFileInfo {
+    let mut info = LogFileInfo {
+        file: path
+            .file_name()
+            .map_or_else(String::new, |n| n.to_string_lossy().into_owned()),
+        start_unix_ns: 0,
+        duration_s: 0.0,
+        messages: 0,
+        faults_at_start: Vec::new(),
+        faults: Vec::new(),
+        controller: String::new(),
+        end: String::new(),
+        next: None,
+    };
+    let mut r = match gateway_core::logging::reader::LogReader::open(path) {
+        Ok(r) => r,
+        Err(e) => {
+            info.end = format!("unreadable: {e}");
+            return info;
+        }
+    };
+    let (mut first, mut last) = (None, 0u64);
+    let mut cut = None;
+    while let Some(m) = r.next_message() {
+        let m = match m {
+            Ok(m) => m,
+            Err(e) => {
+                cut = Some(e.to_string());
+                break;
+            }
+        };
+        info.messages += 1;
+        first.get_or_insert(m.log_time_ns);
+        last = last.max(m.log_time_ns);
+        if m.topic == "/safety" {
+            let fault = m.body["fault"].as_str().unwrap_or("");
+            let name = match m.body["event"].as_str() {
+                Some("tripped") => fault.to_string(),
+                Some("not_armed") => format!("not_armed({fault})"),
+                _ => continue,
+            };
+            // A not_armed fault's trip record follows it: listed once.
+            let shown = info
+                .faults
+                .iter()
+                .any(|f| *f == name || *f == format!("not_armed({name})"));
+            if !shown {
+                info.faults.push(name);
+            }
+        }
+    }
+    info.start_unix_ns = first.unwrap_or(0);
+    info.duration_s = last.saturating_sub(info.start_unix_ns) as f64 * 1e-9;
+    if let Some(p) = r.metadata_named("log_part") {
+        info.faults_at_start = p
+            .get("faults")
+            .map(|f| {
+                f.split(',')
+                    .filter(|s| !s.is_empty())
+                    .map(String::from)
+                    .collect()
+            })
+            .unwrap_or_default();
+    }
+    info.controller = match (r.metadata_named("controller"), r.metadata_named("model")) {
+        (Some(c), _) if c.contains_key("controller") => c["controller"].clone(),
+        (_, Some(m)) => {
+            let mode = m.get("mode").cloned().unwrap_or_else(|| "?".into());
+            match m.get("model_sha256") {
+                Some(h) if mode == "nmpc" && h != "none" => {
+                    format!("nmpc (model {})", &h[..h.len().min(12)])
+                }
+                _ => mode,
+            }
+        }
+        _ => "unknown".into(),
+    };
+    info.next = r
+        .metadata_named("log_continues")
+        .and_then(|m| m.get("next").cloned());
+    info.end = if let Some(e) = cut {
+        format!("cut ({e})")
+    } else if info.next.is_some() {
+        "rotated".into()
+    } else if r.metadata_named("log_stopped").is_some() {
+        "stopped".into()
+    } else if r.metadata_named("summary").is_some() {
+        "clean".into()
+    } else {
+        "cut".into()
+    };
+    info
+}
+
+/// [`log_dir_info`] as a table.
+#[must_use]
+pub fn log_dir_table(dir: &Path, files: &[LogFileInfo]) -> String {
+    let mut s = format!(
+        "{}: {} log file(s), oldest first\n",
+        dir.display(),
+        files.len()
+    );
+    s.push_str(&format!(
+        "  {:<40} {:<20} {:>10} {:>9}  {:<24} {:<8} faults\n",
+        "file", "start (UTC)", "duration", "messages", "controller", "end"
+    ));
+    for f in files {
+        let start = if f.start_unix_ns == 0 {
+            "-".to_string()
+        } else {
+            gateway_core::logging::utc_stamp(f.start_unix_ns / 1_000_000_000)
+        };
+        let mut faults = f.faults.join(",");
+        if !f.faults_at_start.is_empty() {
+            faults = format!(
+                "(latched at start: {}) {faults}",
+                f.faults_at_start.join(",")
+            );
+        }
+        if faults.is_empty() {
+            faults = "-".into();
+        }
+        s.push_str(&format!(
+            "  {:<40} {:<20} {:>9.1}s {:>9}  {:<24} {:<8} {}\n",
+            f.file, start, f.duration_s, f.messages, f.controller, f.end, faults
+        ));
+    }
+    s
 }
 
 /// `gateway log-info LOG.mcap`: metadata, message counts per channel, and every `/safety`

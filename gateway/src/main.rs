@@ -106,10 +106,14 @@ enum Cmd {
     Train(gateway::training::cli::TrainArgs),
     /// Evaluate a model like the paper: ARMSE tables, markdown report, plots.
     Eval(gateway::training::cli::EvalArgs),
-    /// Summarise a log: metadata, messages per channel, safety and task events in order.
+    /// Summarise a log: metadata, messages per channel, safety and task events in order; or
+    /// list a directory of logs with duration, faults and the controller used.
     LogInfo {
-        /// The MCAP log.
+        /// The MCAP log, or a directory of them.
         log: PathBuf,
+        /// The directory listing as one JSON array.
+        #[arg(long)]
+        json: bool,
     },
     /// Validate a config file and print what it sets up.
     CheckConfig {
@@ -310,7 +314,15 @@ fn run(cli: Cli) -> Result<()> {
             print!("{}", gateway::training::cli::run_train(&a, &line)?);
         }
         Cmd::Eval(a) => print!("{}", gateway::training::cli::run_eval(&a)?),
-        Cmd::LogInfo { log } => print!("{}", commands::log_info(&log)?),
+        Cmd::LogInfo { log, json } if log.is_dir() => {
+            let files = commands::log_dir_info(&log)?;
+            if json {
+                println!("{}", serde_json::to_string(&files)?);
+            } else {
+                print!("{}", commands::log_dir_table(&log, &files));
+            }
+        }
+        Cmd::LogInfo { log, .. } => print!("{}", commands::log_info(&log)?),
         Cmd::CheckConfig { file } => print!("{}", commands::check_config(&file)?),
         Cmd::Keygen { file } => {
             commands::keygen(&file)?;

@@ -20,6 +20,7 @@ use tokio::net::UdpSocket;
 use gateway_core::config::LinkConfig;
 use gateway_core::error::GatewayError;
 use gateway_core::error::context;
+use gateway_core::fault::Fault;
 
 /// Where the station sends: `explicit`, else `[link] listen` with an unspecified address
 /// (`0.0.0.0`, `::`) replaced by loopback.
@@ -216,9 +217,33 @@ pub const fn mode_name(m: OperatingMode) -> &'static str {
     }
 }
 
-/// One line for the terminal.
+/// Why the machine is not armed and what to type, from its telemetry; `None` unless faulted.
+/// A machine faulted on nothing but the geometry (workspace, joint limits) reads as "not
+/// armed: reset-to-start needed", as a parked machine is (standing outside the workspace
+/// before anything moved it): reset-to-start is what re-arms it either way.
 #[must_use]
-pub fn format_telemetry(t: &Telemetry) -> String {
+pub fn not_armed(t: &Telemetry, reset_command: &str) -> Option<String> {
+    if t.mode != OperatingMode::Faulted {
+        return None;
+    }
+    let geometric = Fault::Workspace.bit() | Fault::JointLimit.bit();
+    let faults = gateway_core::fault::fault_names(t.faults);
+    Some(if t.faults != 0 && t.faults & !geometric == 0 {
+        format!(
+            "not armed: reset-to-start needed (outside the {}); type `{reset_command}`",
+            faults.join(" and ").replace('_', " ")
+        )
+    } else {
+        format!(
+            "not armed: FAULTS {}; once the cause is fixed, type `{reset_command}`",
+            faults.join(",")
+        )
+    })
+}
+
+/// One line for the terminal; `reset_command` is named when the machine is not armed.
+#[must_use]
+pub fn format_telemetry(t: &Telemetry, reset_command: &str) -> String {
     let d = |v: f32| f64::from(v).to_degrees();
     let faults = gateway_core::fault::fault_names(t.faults);
     format!(
@@ -240,17 +265,17 @@ pub fn format_telemetry(t: &Telemetry) -> String {
         t.counters[1],
         t.counters[2],
         t.counters[3],
-        if faults.is_empty() {
-            String::new()
-        } else {
-            format!(" FAULTS: {}", faults.join(","))
+        match not_armed(t, reset_command) {
+            Some(why) => format!("  {why}"),
+            None if faults.is_empty() => String::new(),
+            None => format!(" FAULTS: {}", faults.join(",")),
         }
     )
 }
 
 /// Telemetry as one JSON object (for `watch --json`).
 #[must_use]
-pub fn telemetry_json(t: &Telemetry, r: &Received) -> String {
+pub fn telemetry_json(t: &Telemetry, r: &Received, reset_command: &str) -> String {
     let age_ms =
         (gateway_core::clock::unix_now_ns() as i128 - i128::from(r.t_send_ns)) as f64 * 1e-6;
     serde_json::json!({
@@ -261,6 +286,7 @@ pub fn telemetry_json(t: &Telemetry, r: &Received) -> String {
         "engine_rpm": if t.engine_rpm.is_finite() { Some(t.engine_rpm) } else { None },
         "faults": t.faults,
         "fault_names": gateway_core::fault::fault_names(t.faults),
+        "not_armed": not_armed(t, reset_command),
         "ticks": t.counters[0],
         "overruns": t.counters[1],
         "bad_frames": t.counters[2],

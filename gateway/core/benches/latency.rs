@@ -229,6 +229,7 @@ fn main() {
                     log: None,
                     live: live_sink,
                     state: None,
+                    journal: None,
                 };
                 let mut out = Outputs::new(4096);
                 let mut stats = RtStats::default();

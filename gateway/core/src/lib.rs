@@ -36,6 +36,8 @@
 //!   link endpoint, the real-time shell, MCAP writing, reading and metadata, log replay.
 //! - [`error`]: [`GatewayError`], [`error::ConfigError`], [`error::ControlError`] and the
 //!   I/O-context helper.
+//! - [`journal`]: the `/safety` events as stderr lines, off the loop thread (a parked
+//!   machine reads "not armed: reset-to-start needed" with the command to type).
 //! - [`persist`]: the latched faults kept across a restart (`safety.state_file`).
 //! - [`live`]: the live view, a Foxglove WebSocket server of the log's channels and a 3D scene
 //!   of the arm, fed from the tick by a bounded queue.
@@ -49,6 +51,7 @@ pub mod core;
 pub mod error;
 pub mod estimator;
 pub mod fault;
+pub mod journal;
 pub mod link;
 pub mod live;
 pub mod logging;

@@ -217,6 +217,13 @@ pub enum SafetyEvent {
         /// The threshold.
         limit: f64,
     },
+    /// Not armed: the machine stood outside the limits (`fault`: workspace or joint limit)
+    /// before it moved under this gateway, i.e. it is parked; reset-to-start is needed. Logged
+    /// just before the `Tripped` record of the same fault, which latches as any trip does.
+    NotArmed {
+        /// Workspace or joint limit.
+        fault: Fault,
+    },
     /// The operator asked for a reset.
     ResetRequested,
     /// … and it was refused because `blocking` still holds.

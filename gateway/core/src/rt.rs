@@ -319,6 +319,8 @@ pub struct RtIo {
     /// The safety state file's writer ([`crate::persist`]), if persisting: every change of
     /// the core's latched faults is handed to it; a failed write trips `state_file`.
     pub state: Option<StatePersister>,
+    /// The stderr journal of `/safety` events ([`crate::journal`]), if one is kept.
+    pub journal: Option<crate::journal::Journal>,
 }
 
 /// What the loop last handed to the state persister.
@@ -397,6 +399,13 @@ fn drain(out: &mut Outputs, io: &mut RtIo, stats: &mut RtStats) {
         for r in &out.records {
             if !live.offer(r) {
                 stats.live_dropped += 1;
+            }
+        }
+    }
+    if let Some(j) = &io.journal {
+        for r in &out.records {
+            if let Record::Safety(s) = r {
+                j.offer(s);
             }
         }
     }

@@ -72,6 +72,12 @@ fn two_seconds_of_the_running_loop_allocate_nothing() {
             state: Some(
                 gateway_core::persist::StatePersister::start(&state_path, FaultSet::EMPTY).unwrap(),
             ),
+            // The stderr journal: a `try_send` per `/safety` record.
+            journal: Some(
+                gateway_core::journal::Journal::start("gateway run --reset".into())
+                    .unwrap()
+                    .0,
+            ),
         };
         let mut out = Outputs::new(4096);
         let mut stats = RtStats::default();

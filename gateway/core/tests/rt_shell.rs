@@ -107,6 +107,7 @@ fn shell_ticks_at_50_hz_serves_the_link_and_leaves_the_safe_state() {
             log: None,
             live: None,
             state: None,
+            journal: None,
         };
         let mut out = Outputs::new(4096);
         let mut stats = RtStats::default();
@@ -353,6 +354,7 @@ fn a_log_that_fails_during_the_run_latches_log_failure() {
             log: Some(writer.sink()),
             live: None,
             state: None,
+            journal: None,
         };
         let mut out = Outputs::new(4096);
         let mut stats = RtStats::default();

@@ -372,6 +372,9 @@ pub enum Compression {
     None,
 }
 
+/// The smallest `logging.max_file_mb`: one chunk ([`crate::logging::writer::CHUNK_SIZE_BYTES`]).
+const CHUNK_MB: u64 = crate::logging::writer::CHUNK_SIZE_BYTES >> 20;
+
 /// `[logging]`: the MCAP field log.
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -392,6 +395,14 @@ pub struct LoggingConfig {
     /// `log_failure` (safe state; a reset re-trips while logging is down) and `gateway run`
     /// exits non-zero.
     pub min_free_mb: u32,
+    /// Rotation by size (MB; 0: none): at the first chunk close after the file passes this,
+    /// the log goes on in a new file, each one readable on its own.
+    #[serde(default)]
+    pub max_file_mb: u32,
+    /// Rotation by time (s; 0: none): at the first chunk close after the file has been open
+    /// this long, likewise.
+    #[serde(default)]
+    pub max_file_s: u32,
 }
 
 impl LoggingConfig {
@@ -399,6 +410,15 @@ impl LoggingConfig {
     #[must_use]
     pub const fn min_free_bytes(&self) -> u64 {
         (self.min_free_mb as u64) << 20
+    }
+
+    /// `max_file_mb` and `max_file_s` as the writer's [`crate::logging::Rotation`].
+    #[must_use]
+    pub const fn rotation(&self) -> crate::logging::Rotation {
+        crate::logging::Rotation {
+            max_file_bytes: (self.max_file_mb as u64) << 20,
+            max_file_s: self.max_file_s as u64,
+        }
     }
 }
 
@@ -428,7 +448,23 @@ impl LoggingConfig {
             u64::from(self.min_free_mb),
             0,
             1_000_000,
-        )
+        )?;
+        // A file smaller than one chunk, or shorter than ten chunk periods, is all overhead
+        // (every file repeats the schemas and the config).
+        let off_or = |path: &str, v: u32, lo: u64, hi: u64| {
+            if v == 0 || (lo..=hi).contains(&u64::from(v)) {
+                Ok(())
+            } else {
+                Err(ConfigError::field(
+                    path,
+                    v,
+                    format!("must be 0 (no rotation) or in [{lo}, {hi}]"),
+                ))
+            }
+        };
+        off_or("logging.max_file_mb", self.max_file_mb, CHUNK_MB, 1_000_000)?;
+        off_or("logging.max_file_s", self.max_file_s, 10, 7 * 86_400)?;
+        Ok(())
     }
 }
 

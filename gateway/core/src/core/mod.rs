@@ -362,6 +362,11 @@ pub struct Gateway {
     restored: crate::safety::FaultSet,
     /// The MCAP log stopped (the shell reports it; see [`Gateway::log_stopped`]).
     log_stop: Option<crate::logging::LogState>,
+    /// A moving mode (run, collect, reset-to-start) has been entered since construction.
+    moved: bool,
+    /// Not armed because the machine stood outside the limits before it ever moved under
+    /// this gateway (parked): [`Gateway::parked`].
+    parked: bool,
 
     command: CommandState,
     link: LinkState,
@@ -482,6 +487,8 @@ impl Gateway {
             reset_owed: crate::safety::FaultSet::EMPTY,
             restored: opts.restored_faults,
             log_stop: None,
+            moved: false,
+            parked: false,
             command: CommandState {
                 u_sent: [0.0; 3],
                 engine_req: None,
@@ -551,6 +558,17 @@ impl Gateway {
     #[must_use]
     pub const fn first_trip(&self) -> Option<(u64, Trip)> {
         self.latch.first()
+    }
+
+    /// Not armed because the machine was parked outside the limits: a joint-limit or
+    /// workspace trip before anything moved under this gateway (a machine parked with the
+    /// tool on the ground is outside the workspace). The fault is latched as any trip is (the
+    /// safe state; only a reset-to-start re-arms); this only changes how it is shown: the
+    /// `/safety` record `not_armed` comes before the trip, `gateway run` says "not armed:
+    /// reset-to-start needed" with the command to type. Cleared by the reset.
+    #[must_use]
+    pub const fn parked(&self) -> bool {
+        self.parked
     }
 
     /// Counters.
@@ -630,7 +648,16 @@ impl Gateway {
     }
 
     fn trip(&mut self, now_ns: u64, t: Trip, out: &mut Outputs) {
+        // Outside the limits before anything moved: a parked machine, not a failure. Latched
+        // all the same; only the presentation differs ([`Gateway::parked`]).
+        let parked = !self.moved
+            && !self.mode.is_moving()
+            && matches!(t.fault, Fault::Workspace | Fault::JointLimit);
         if self.latch.trip(now_ns, t) {
+            if parked {
+                self.parked = true;
+                self.record_safety(out, now_ns, SafetyEvent::NotArmed { fault: t.fault });
+            }
             self.counters.trips += 1;
             self.record_safety(
                 out,
@@ -654,6 +681,7 @@ impl Gateway {
         }
         self.mode = to;
         self.mode_since_ns = now_ns;
+        self.moved |= to.is_moving();
         if to != Mode::ResetToStart {
             self.reset = None;
             self.reset_owed = crate::safety::FaultSet::EMPTY;

@@ -104,6 +104,7 @@ impl Gateway {
                 // A reset during reset-to-start keeps what the first one still owes.
                 self.reset_owed = self.persistent_faults();
                 self.latch.clear();
+                self.parked = false;
                 self.supervisor.reset();
                 self.command.failures = 0;
                 self.task.runner = None;

@@ -377,6 +377,11 @@ pub fn safety(out: &mut String, r: &SafetyRecord) {
                 .f64("value", value)
                 .f64("limit", limit);
         }
+        SafetyEvent::NotArmed { fault } => {
+            o.str("event", "not_armed")
+                .str("fault", fault.name())
+                .str("needs", "reset_to_start");
+        }
         SafetyEvent::ResetRequested => {
             o.str("event", "reset_requested");
         }

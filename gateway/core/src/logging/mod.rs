@@ -26,7 +26,10 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 pub use metadata::{model_hash, start_metadata, summary_metadata};
-pub use writer::{LogGuard, LogOptions, LogSink, LogState, LogSummary, LogTarget, LogWriter};
+pub use writer::{
+    LogGuard, LogOptions, LogSink, LogState, LogSummary, LogTarget, LogWriter, Rotation,
+    next_file_path,
+};
 
 /// The git commit of the build, if known: `EXCAVATOR_GIT_COMMIT` from the environment
 /// (packaging sets it), else the commit captured at build time (`build.rs`, the one the J1939

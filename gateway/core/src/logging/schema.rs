@@ -228,9 +228,10 @@ pub fn schema(name: &str) -> Option<Value> {
                     ("t_ns", int("time, ns")),
                     (
                         "event",
-                        json!({"type": "string", "enum": ["tripped", "reset_requested", "reset_rejected", "re_armed", "collect_halted", "collect_resumed", "request_refused", "mode_changed", "address_lost", "peer_name", "peer_dtc"]}),
+                        json!({"type": "string", "enum": ["tripped", "not_armed", "reset_requested", "reset_rejected", "re_armed", "collect_halted", "collect_resumed", "request_refused", "mode_changed", "address_lost", "peer_name", "peer_dtc"]}),
                     ),
-                    ("fault", string("the check that tripped / blocks / halted")),
+                    ("fault", string("the check that tripped / blocks / halted (not_armed: workspace or joint_limit, the machine parked outside them)")),
+                    ("needs", string("not_armed: what re-arms the machine (reset_to_start)")),
                     ("value", num_or_null("measured value, units of the check")),
                     ("limit", num_or_null("threshold, units of the check")),
                     ("requested", string("mode requested")),

@@ -19,6 +19,16 @@
 //! trip record is in, at most [`STOP_GRACE_MAX`]), a `log_stopped` metadata
 //! record, and the summary section, so the file stays complete and indexed. The shell reports
 //! either state to the core, which latches `log_failure` (see the safety module).
+//!
+//! # Rotation (`[logging] max_file_mb`, `max_file_s`)
+//! A file-backed log ([`LogWriter::create_rotating`]) moves on to a new file at the first
+//! chunk close after the file passes [`Rotation::max_file_bytes`] on the disk or has been open
+//! [`Rotation::max_file_s`]: the old file gets a `log_continues` metadata record (the next
+//! file's name) and its summary section; the new one, named by its own start time, starts with
+//! the header, every schema and channel, the start metadata again (config, build, run,
+//! model) and a `log_part` record (its number, the previous file, the mode and the latched
+//! faults at its start), so each file reads on its own. The end-of-run metadata (`summary`)
+//! is in the last file.
 
 use std::collections::BTreeMap;
 use std::fs::File;
@@ -185,11 +195,67 @@ pub struct LogOptions {
     pub metadata: Vec<(String, BTreeMap<String, String>)>,
 }
 
+/// When a log moves on to a new file (0: never by that measure).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct Rotation {
+    /// At the first chunk close after the file is this large on the disk, bytes.
+    pub max_file_bytes: u64,
+    /// At the first chunk close after the file has been open this long, s.
+    pub max_file_s: u64,
+}
+
+impl Rotation {
+    /// No rotation: one file per run.
+    pub const NONE: Self = Self {
+        max_file_bytes: 0,
+        max_file_s: 0,
+    };
+
+    const fn is_none(self) -> bool {
+        self.max_file_bytes == 0 && self.max_file_s == 0
+    }
+}
+
+/// The name of the file after `prev`: the same prefix with the current UTC stamp when `prev`
+/// ends in one (`gateway-20260101T000000Z.mcap` → `gateway-<now>.mcap`), else `prev`'s stem
+/// with `-<part>`; `-2`, `-3`… added while the name is taken.
+#[must_use]
+pub fn next_file_path(prev: &Path, part: u32) -> PathBuf {
+    let dir = prev.parent().unwrap_or_else(|| Path::new("."));
+    let stem = prev
+        .file_stem()
+        .map_or_else(String::new, |s| s.to_string_lossy().into_owned());
+    // A stamp is 16 characters, `yyyymmddThhmmssZ`, after a dash; a suffix `-N` may follow it.
+    let base = stem
+        .rsplit_once('-')
+        .filter(|(_, n)| !n.is_empty() && n.len() < 4 && n.bytes().all(|b| b.is_ascii_digit()))
+        .map_or(stem.as_str(), |(b, _)| b);
+    let is_stamp = |s: &str| s.len() == 16 && &s[8..9] == "T" && s.ends_with('Z');
+    let stem = match base.rsplit_once('-') {
+        Some((prefix, stamp)) if is_stamp(stamp) => {
+            let secs = std::time::SystemTime::now()
+                .duration_since(std::time::UNIX_EPOCH)
+                .map_or(0, |d| d.as_secs());
+            format!("{prefix}-{}", super::utc_stamp(secs))
+        }
+        _ => format!("{base}-{part:03}"),
+    };
+    let mut p = dir.join(format!("{stem}.mcap"));
+    let mut n = 2;
+    while p.exists() {
+        p = dir.join(format!("{stem}-{n}.mcap"));
+        n += 1;
+    }
+    p
+}
+
 /// What a finished log holds.
 #[derive(Debug, Clone, Default, PartialEq, Eq)]
 pub struct LogSummary {
-    /// The file.
+    /// The (first) file.
     pub path: PathBuf,
+    /// Every file of the run in order, `path` first (more than one after a rotation).
+    pub files: Vec<PathBuf>,
     /// Messages written per topic.
     pub messages: BTreeMap<String, u64>,
     /// Records dropped because the queue was full.
@@ -198,7 +264,7 @@ pub struct LogSummary {
     pub dropped_write_error: u64,
     /// Chunks closed by the period timer or the size limit.
     pub chunks: u64,
-    /// File size, bytes.
+    /// Size of all the files, bytes.
     pub bytes: u64,
     /// The first write error, or why the free-space guard stopped logging, if either.
     pub error: Option<String>,
@@ -351,6 +417,7 @@ struct Worker {
     w: mcap::Writer<Target>,
     ch: Channels,
     buses: Vec<String>,
+    compression: Compression,
     offset_ns: u64,
     seq: BTreeMap<u16, u32>,
     buf: String,
@@ -365,6 +432,63 @@ struct Worker {
     stopping: Option<(Instant, u64)>,
     /// The guard closed the file.
     closed: bool,
+    /// Moving on to new files ([`Rotation`]); `None` for a target that is not a file.
+    rotate: Option<Rotator>,
+}
+
+/// The rotation state of a file-backed writer.
+struct Rotator {
+    limits: Rotation,
+    /// The current file was opened then.
+    opened: Instant,
+    /// Start metadata repeated at the top of every file.
+    metadata: Vec<(String, BTreeMap<String, String>)>,
+    /// Files opened so far (1 before the first rotation).
+    part: u32,
+    /// The mode, from the last `mode_changed` record (`None`: none seen yet).
+    mode: Option<crate::record::Mode>,
+    /// The latched faults after the last `/safety` record.
+    faults: u64,
+}
+
+/// Opens a log file as a durable write target.
+fn open_file(path: &Path) -> io::Result<Target> {
+    let file = File::create(path)?;
+    Ok(Box::new(DurableFile {
+        inner: BufWriter::with_capacity(256 << 10, file),
+    }))
+}
+
+/// A writer on `target` with the header, every schema and channel, and `metadata`.
+fn start_file(
+    target: Target,
+    compression: Compression,
+    buses: &[String],
+    metadata: &[(String, BTreeMap<String, String>)],
+) -> mcap::McapResult<(mcap::Writer<Target>, Channels)> {
+    let compression = match compression {
+        Compression::Zstd => Some(mcap::Compression::Zstd),
+        Compression::Lz4 => Some(mcap::Compression::Lz4),
+        Compression::None => None,
+    };
+    let mut w = mcap::WriteOptions::new()
+        .compression(compression)
+        .profile(PROFILE)
+        .library(format!("{LIBRARY_PREFIX}/{}", env!("CARGO_PKG_VERSION")))
+        .chunk_size(Some(CHUNK_SIZE_BYTES))
+        // Compress in the writer thread itself: no worker threads competing with the
+        // control loop for the two cores.
+        .compression_threads(0)
+        .create(target)?;
+    let ch = register(&mut w, buses)?;
+    for (name, metadata) in metadata {
+        w.write_metadata(&Metadata {
+            name: name.clone(),
+            metadata: metadata.clone(),
+        })?;
+    }
+    w.flush()?;
+    Ok((w, ch))
 }
 
 impl Worker {
@@ -493,6 +617,12 @@ impl Worker {
             log_time,
             publish_time,
         };
+        if let (Some(rot), Record::Safety(x)) = (self.rotate.as_mut(), r) {
+            rot.faults = x.faults;
+            if let crate::record::SafetyEvent::ModeChanged { to, .. } = x.event {
+                rot.mode = Some(to);
+            }
+        }
         match self.w.write_to_known_channel(&header, self.buf.as_bytes()) {
             Ok(()) => {
                 if let Record::Safety(x) = r
@@ -521,6 +651,89 @@ impl Worker {
             Err(e) => self.fail("chunk flush", &e),
         }
         self.check_space();
+        self.rotate_if_due();
+    }
+
+    /// At a chunk boundary: a new file when the current one is large or old enough.
+    fn rotate_if_due(&mut self) {
+        let Some(rot) = self.rotate.as_ref() else {
+            return;
+        };
+        if self.failed || self.closed || self.stopping.is_some() {
+            return;
+        }
+        let current = self.summary.files.last().cloned().unwrap_or_default();
+        let by_size = rot.limits.max_file_bytes > 0
+            && std::fs::metadata(&current).is_ok_and(|m| m.len() >= rot.limits.max_file_bytes);
+        let by_time = rot.limits.max_file_s > 0
+            && rot.opened.elapsed() >= Duration::from_secs(rot.limits.max_file_s);
+        if !(by_size || by_time) {
+            return;
+        }
+        let part = rot.part + 1;
+        let next = next_file_path(&current, part);
+        let name = |p: &Path| {
+            p.file_name()
+                .map_or_else(String::new, |n| n.to_string_lossy().into_owned())
+        };
+        let mut meta = rot.metadata.clone();
+        let mut m = BTreeMap::new();
+        m.insert("part".into(), part.to_string());
+        m.insert("previous".into(), name(&current));
+        m.insert(
+            "start_unix_ns".into(),
+            crate::clock::unix_now_ns().to_string(),
+        );
+        m.insert(
+            "mode".into(),
+            rot.mode.map_or("unknown", crate::record::Mode::name).into(),
+        );
+        m.insert(
+            "faults".into(),
+            crate::fault::fault_names(rot.faults).join(","),
+        );
+        m.insert(
+            "reason".into(),
+            if by_size { "size" } else { "time" }.into(),
+        );
+        meta.push(("log_part".into(), m));
+        let opened = open_file(&next)
+            .map_err(mcap::McapError::Io)
+            .and_then(|t| start_file(t, self.compression, &self.buses, &meta));
+        let (w, ch) = match opened {
+            Ok(v) => v,
+            Err(e) => {
+                self.fail(&format!("rotation to {}", next.display()), &e);
+                return;
+            }
+        };
+        let mut cont = BTreeMap::new();
+        cont.insert("next".into(), name(&next));
+        cont.insert(
+            "end_unix_ns".into(),
+            crate::clock::unix_now_ns().to_string(),
+        );
+        let mut old = std::mem::replace(&mut self.w, w);
+        self.ch = ch;
+        self.seq.clear();
+        let closed = old
+            .write_metadata(&Metadata {
+                name: "log_continues".into(),
+                metadata: cont,
+            })
+            .and_then(|()| old.finish().map(drop))
+            .map_err(|e| e.to_string())
+            .and_then(|()| old.into_inner().flush().map_err(|e| e.to_string()));
+        if let Err(e) = closed {
+            // The old file ends at its last chunk; the new one goes on.
+            tracing::error!(path = %current.display(), "closing the rotated MCAP log failed: {e}");
+        }
+        tracing::info!(path = %next.display(), part, "MCAP log rotated");
+        self.summary.files.push(next);
+        if let Some(rot) = self.rotate.as_mut() {
+            rot.part = part;
+            rot.opened = Instant::now();
+        }
     }
 
     fn run(mut self, rx: mpsc::Receiver<Msg>, period: Duration) -> LogSummary {
@@ -579,7 +792,15 @@ impl Worker {
             self.summary.error = Some(format!("final flush: {e}"));
         }
         drop(file);
-        self.summary.bytes = std::fs::metadata(&self.summary.path).map_or(0, |m| m.len());
+        if self.summary.files.is_empty() {
+            self.summary.files.push(self.summary.path.clone());
+        }
+        self.summary.bytes = self
+            .summary
+            .files
+            .iter()
+            .map(|p| std::fs::metadata(p).map_or(0, |m| m.len()))
+            .sum();
         self.summary.state = Some(LogState::from_u8(self.state.load(Ordering::Acquire)));
         self.summary
     }
@@ -603,6 +824,19 @@ impl LogWriter {
     /// # Errors
     /// [`GatewayError::Io`] naming the file, or the free space below the minimum.
     pub fn create_guarded(opts: LogOptions, min_free_bytes: u64) -> Result<Self, GatewayError> {
+        Self::create_rotating(opts, min_free_bytes, Rotation::NONE)
+    }
+
+    /// As [`LogWriter::create_guarded`], moving on to a new file by `rotation` (see the
+    /// module docs, *Rotation*).
+    ///
+    /// # Errors
+    /// As [`LogWriter::create_guarded`].
+    pub fn create_rotating(
+        opts: LogOptions,
+        min_free_bytes: u64,
+        rotation: Rotation,
+    ) -> Result<Self, GatewayError> {
         let path = opts.path.clone();
         let io_err = |e: io::Error| crate::error::context(path.display(), e);
         let dir = path
@@ -622,15 +856,12 @@ impl LogWriter {
                 min_free_bytes >> 20
             ))));
         }
-        let file = File::create(&path).map_err(io_err)?;
-        let target: Target = Box::new(DurableFile {
-            inner: BufWriter::with_capacity(256 << 10, file),
-        });
-        Self::create_on(opts, target, guard)
+        let target = open_file(&path).map_err(io_err)?;
+        Self::start(opts, target, guard, rotation)
     }
 
     /// As [`LogWriter::create`], writing to `target` (the file named by `opts.path` is only
-    /// used in the summary and messages) with the free-space `guard`.
+    /// used in the summary and messages) with the free-space `guard`; never rotates.
     ///
     /// # Errors
     /// [`GatewayError::Io`] if the header cannot be written.
@@ -639,43 +870,40 @@ impl LogWriter {
         target: Box<dyn LogTarget>,
         guard: LogGuard,
     ) -> Result<Self, GatewayError> {
+        Self::start(opts, target, guard, Rotation::NONE)
+    }
+
+    fn start(
+        opts: LogOptions,
+        target: Target,
+        guard: LogGuard,
+        rotation: Rotation,
+    ) -> Result<Self, GatewayError> {
         let path = opts.path.clone();
         let io_err = |e: io::Error| crate::error::context(path.display(), e);
-        let compression = match opts.compression {
-            Compression::Zstd => Some(mcap::Compression::Zstd),
-            Compression::Lz4 => Some(mcap::Compression::Lz4),
-            Compression::None => None,
-        };
-        let mut w = mcap::WriteOptions::new()
-            .compression(compression)
-            .profile(PROFILE)
-            .library(format!("{LIBRARY_PREFIX}/{}", env!("CARGO_PKG_VERSION")))
-            .chunk_size(Some(CHUNK_SIZE_BYTES))
-            // Compress in the writer thread itself: no worker threads competing with the
-            // control loop for the two cores.
-            .compression_threads(0)
-            .create(target)
+        let (w, ch) = start_file(target, opts.compression, &opts.bus_names, &opts.metadata)
             .map_err(|e| mcap_err(&path, e))?;
-        let ch = register(&mut w, &opts.bus_names).map_err(|e| mcap_err(&path, e))?;
-        for (name, metadata) in &opts.metadata {
-            w.write_metadata(&Metadata {
-                name: name.clone(),
-                metadata: metadata.clone(),
-            })
-            .map_err(|e| mcap_err(&path, e))?;
-        }
-        w.flush().map_err(|e| mcap_err(&path, e))?;
         let (tx, rx) = mpsc::sync_channel(opts.queue_records.max(1));
         let state = Arc::new(AtomicU8::new(LogState::Ok as u8));
+        let rotate = (!rotation.is_none()).then(|| Rotator {
+            limits: rotation,
+            opened: Instant::now(),
+            metadata: opts.metadata.clone(),
+            part: 1,
+            mode: None,
+            faults: 0,
+        });
         let worker = Worker {
             w,
             ch,
             buses: opts.bus_names.clone(),
+            compression: opts.compression,
             offset_ns: opts.unix_offset_ns,
             seq: BTreeMap::new(),
             buf: String::with_capacity(4096),
             summary: LogSummary {
                 path: path.clone(),
+                files: vec![path.clone()],
                 ..LogSummary::default()
             },
             failed: false,
@@ -685,6 +913,7 @@ impl LogWriter {
             stopping: None,
             trip_logged: false,
             closed: false,
+            rotate,
         };
         let period = Duration::from_millis(u64::from(opts.chunk_period_ms.clamp(1, 1000)));
         let thread = std::thread::Builder::new()
