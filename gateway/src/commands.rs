@@ -813,7 +813,7 @@ fn log_file_info(path: &Path) -> LogFileInfo {
             let mode = m.get("mode").cloned().unwrap_or_else(|| "?".into());
             match m.get("model_sha256") {
                 Some(h) if mode == "nmpc" && h != "none" => {
-                    format!("nmpc (model {})", &h[..h.len().min(12)])
+                    format!("nmpc (model {})", h.chars().take(12).collect::<String>())
                 }
                 _ => mode,
             }

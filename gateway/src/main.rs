@@ -90,9 +90,10 @@ enum Cmd {
     /// Re-run the controller on a recorded log in simulated time; report how its commands
     /// differ from the recorded ones.
     Replay {
-        /// The MCAP log.
+        /// The MCAP log, or a can-utils log (`candump -l`), which needs `--config`.
         log: PathBuf,
-        /// Config to replay with (default: the one recorded in the log), e.g. a new controller.
+        /// Config to replay with (default: the one recorded in an MCAP log), e.g. a new
+        /// controller.
         #[arg(long)]
         config: Option<PathBuf>,
         /// Print the report as one JSON object.
@@ -269,14 +270,23 @@ fn run(cli: Cli) -> Result<()> {
             }
         }
         Cmd::Replay { log, config, json } => {
+            let candump = gateway_core::replay::is_candump(&log)?;
             let cfg = match &config {
                 Some(p) => load(p)?,
+                None if candump => anyhow::bail!(
+                    "{}: a candump log holds no config: pass --config FILE (e.g. configs/bench-vcan.toml)",
+                    log.display()
+                ),
                 None => {
                     gateway_core::replay::log_config(&log, &gateway_core::config::configs_dir())?
                 }
             };
             let (law, name, fallback) = gateway_core::control::law_with_fallback(&cfg)?;
-            let r = gateway_core::replay::replay(&log, &cfg, law)?;
+            let r = if candump {
+                gateway_core::replay::replay_candump(&log, &cfg, law)?
+            } else {
+                gateway_core::replay::replay(&log, &cfg, law)?
+            };
             if json {
                 println!("{}", serde_json::to_string(&r)?);
             } else {

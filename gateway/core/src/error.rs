@@ -79,6 +79,26 @@ pub enum GatewayError {
     /// An I/O error at the shell's boundary.
     #[error(transparent)]
     Io(#[from] std::io::Error),
+    /// A line of a candump log could not be read ([`crate::candump`]).
+    #[error("{path}:{line}: {message}: {text:?}")]
+    Candump {
+        /// The log file.
+        path: String,
+        /// Line number, from 1.
+        line: usize,
+        /// What is wrong with it.
+        message: &'static str,
+        /// The line (at most 120 characters of it).
+        text: String,
+    },
+    /// A candump log with nothing to replay: no classical CAN data frame.
+    #[error(
+        "{path}: no classical CAN data frame in the log (empty, or only comments, remote, error or CAN FD frames)"
+    )]
+    CandumpEmpty {
+        /// The log file.
+        path: String,
+    },
 }
 
 impl GatewayError {

@@ -33,7 +33,8 @@
 //!   (`SCHED_FIFO`, `mlockall`), the preallocated outputs, log records.
 //! - [`sim`]: the lockstep shell and the in-process bus.
 //! - [`transport`], [`link`], [`rt`], [`logging`], [`replay`]: the I/O side: transports, the
-//!   link endpoint, the real-time shell, MCAP writing, reading and metadata, log replay.
+//!   link endpoint, the real-time shell, MCAP writing, reading and metadata, log replay (of
+//!   MCAP logs and of can-utils logs, [`candump`]).
 //! - [`error`]: [`GatewayError`], [`error::ConfigError`], [`error::ControlError`] and the
 //!   I/O-context helper.
 //! - [`journal`]: the `/safety` events as stderr lines, off the loop thread (a parked
@@ -43,6 +44,7 @@
 //!   of the arm, fed from the tick by a bounded queue.
 #![deny(missing_docs)]
 
+pub mod candump;
 pub mod clock;
 pub mod collect;
 pub mod config;

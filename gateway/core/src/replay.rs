@@ -15,6 +15,18 @@
 //! Compared per tick where the recorded command came from the run-mode controller: valve
 //! commands (RMS and max difference per joint), engine requests, and ticks where one side
 //! commanded the safe state and the other did not.
+//!
+//! # A candump log ([`replay_candump`])
+//! A can-utils log (`candump -l`, [`crate::candump`]) holds only the bus, so the config comes
+//! from `--config`. Every frame of the config's interface (else of the first interface in the
+//! log) is fed at its time, with that time as its kernel stamp, except the recorded gateway's
+//! own frames (source address `bus.gateway_address`): those are the recorded commands (the
+//! valve commands decoded per section), and fed back they would be a second node commanding
+//! in the gateway's name. The core ticks every control period from the first frame. A candump
+//! log holds no operator requests, so the replayed core stays in the mode it starts in: the
+//! report says what the supervisor made of the recorded bus (its faults, the safe-state
+//! ticks against the recorded ones); `controller_ticks` counts the ticks where the recorded
+//! gateway commanded motion.
 
 use std::path::Path;
 
@@ -72,6 +84,15 @@ pub struct ReplayReport {
     pub replayed_faults: u64,
     /// The log ended early (crash): replayed up to there.
     pub truncated: bool,
+    /// `mcap` or `candump`.
+    pub format: &'static str,
+    /// candump: the recorded gateway's own frames (not fed; its valve commands are the
+    /// recorded commands).
+    pub own_frames: u64,
+    /// candump: remote, error and CAN FD frames, and frames of other interfaces (not fed).
+    pub other_frames: u64,
+    /// candump: the interface whose frames were fed.
+    pub interface: Option<String>,
 }
 
 struct Acc {
@@ -124,6 +145,7 @@ pub fn replay(
     let mut out = Outputs::new(4096);
     let mut rep = ReplayReport {
         log: path.display().to_string(),
+        format: "mcap",
         ..ReplayReport::default()
     };
     let mut acc = Acc {
@@ -204,6 +226,204 @@ pub fn replay(
         max_abs: acc.max_abs,
     };
     Ok(rep)
+}
+
+/// Replays a candump log through `law` with `cfg` (see the module docs, *A candump log*).
+///
+/// # Errors
+/// The file cannot be read, a line is malformed ([`GatewayError::Candump`] with its number),
+/// the log holds no data frame, or the core not built.
+pub fn replay_candump(
+    path: &Path,
+    cfg: &GatewayConfig,
+    law: ControlLaw,
+) -> Result<ReplayReport, GatewayError> {
+    use std::io::BufRead as _;
+    let mut cfg = cfg.clone();
+    cfg.link.enabled = false;
+    let time = SimTime::new();
+    let mut gw = Gateway::new(
+        &cfg,
+        law,
+        Clock::replay(time.clone()),
+        GatewayOptions::default(),
+    )?;
+    let own = cfg.bus.gateway_address;
+    let period_ns = cfg.period_ns();
+    let open = || std::fs::File::open(path).map_err(|e| crate::error::context(path.display(), e));
+    // The config's interface if the log has it, else the first one in the log.
+    let mentions_cfg = std::io::BufReader::new(open()?)
+        .lines()
+        .map_while(Result::ok)
+        .any(|l| l.split_ascii_whitespace().nth(1) == Some(cfg.transport.interface.as_str()));
+    let file = open()?;
+    let mut out = Outputs::new(4096);
+    let mut rep = ReplayReport {
+        log: path.display().to_string(),
+        format: "candump",
+        ..ReplayReport::default()
+    };
+    let mut acc = Acc {
+        sum_sq: [0.0; 3],
+        max_abs: [0.0; 3],
+    };
+    // The recorded commands: the newest valve command per section ([u; 3], blocked?).
+    let mut recorded = [(0.0f64, true); 3];
+    let mut t0: Option<u64> = None;
+    let mut next_tick = 0u64;
+    let mut interface: Option<String> = mentions_cfg.then(|| cfg.transport.interface.clone());
+    let mut line_no = 0usize;
+    let mut last_t = 0u64;
+    let candump_error = |line: usize, message: &'static str, text: &str| GatewayError::Candump {
+        path: path.display().to_string(),
+        line,
+        message,
+        text: text.chars().take(120).collect(),
+    };
+    for line in std::io::BufReader::new(file).lines() {
+        line_no += 1;
+        let line =
+            line.map_err(|e| crate::error::context(format!("{}:{line_no}", path.display()), e))?;
+        let parsed =
+            crate::candump::parse_line(&line).map_err(|e| candump_error(line_no, e.0, &line))?;
+        let (t_unix, frame) = match parsed {
+            crate::candump::DumpLine::Blank => continue,
+            crate::candump::DumpLine::Other { .. } => {
+                rep.other_frames += 1;
+                continue;
+            }
+            crate::candump::DumpLine::Frame {
+                t_unix_ns,
+                interface: iface,
+                frame,
+            } => {
+                let want = interface.get_or_insert_with(|| iface.to_string());
+                if want != iface {
+                    rep.other_frames += 1;
+                    continue;
+                }
+                (t_unix_ns, frame)
+            }
+        };
+        // Core time: ns since the first frame, plus one period so the first tick is not 0.
+        let base = *t0.get_or_insert(t_unix);
+        let Some(t) = t_unix.checked_sub(base).map(|d| d + period_ns) else {
+            return Err(candump_error(
+                line_no,
+                "time stamp earlier than the line before (a log of one interface runs forward)",
+                &line,
+            ));
+        };
+        if t < last_t {
+            return Err(candump_error(
+                line_no,
+                "time stamp earlier than the line before (a log of one interface runs forward)",
+                &line,
+            ));
+        }
+        if t - last_t > MAX_GAP_NS {
+            return Err(candump_error(
+                line_no,
+                "more than 600 s without a frame before this line (two sessions in one file?)",
+                &line,
+            ));
+        }
+        last_t = t;
+        if next_tick == 0 {
+            next_tick = t;
+        }
+        while next_tick <= t {
+            time.set_ns(next_tick);
+            gw.tick(next_tick, &mut out);
+            gw.after_send();
+            rep.ticks_replayed += 1;
+            if let Some(c) = out.records.iter().rev().find_map(|r| match r {
+                Record::Command(c) => Some(*c),
+                _ => None,
+            }) {
+                compare_recorded(&recorded, &c, &mut rep, &mut acc);
+            }
+            out.clear();
+            next_tick += period_ns;
+        }
+        let sa = drivers::J1939Id::from_frame(&frame).map(|id| id.source());
+        if sa == Ok(own) {
+            rep.own_frames += 1;
+            if let Ok(drivers::busmap::BusMessage::ValveCommand { joint, command }) =
+                gw.bus_map().classify(&frame)
+            {
+                recorded[joint as usize] = (
+                    command.to_u(),
+                    command.state == drivers::valve::ValveState::Block,
+                );
+            }
+            continue;
+        }
+        time.set_ns(t);
+        gw.handle_can(t, 0, &frame, Some(t), &mut out);
+        rep.frames += 1;
+        out.clear();
+    }
+    if rep.frames == 0 && rep.own_frames == 0 {
+        return Err(GatewayError::CandumpEmpty {
+            path: path.display().to_string(),
+        });
+    }
+    rep.ticks_recorded = rep.ticks_replayed;
+    rep.replayed_faults = gw.faults().bits();
+    rep.interface = interface;
+    let n = rep.compared_ticks.max(1) as f64;
+    rep.valves = Diff {
+        rms: acc.sum_sq.map(|s| (s / n).sqrt()),
+        max_abs: acc.max_abs,
+    };
+    Ok(rep)
+}
+
+/// The longest gap between two frames a candump replay ticks through.
+const MAX_GAP_NS: u64 = 600_000_000_000;
+
+/// One tick of a candump replay against the recorded valve commands.
+fn compare_recorded(
+    recorded: &[(f64, bool); 3],
+    rp: &CommandRecord,
+    rep: &mut ReplayReport,
+    acc: &mut Acc,
+) {
+    let rec_safe = recorded.iter().all(|(u, blocked)| *blocked && *u == 0.0);
+    if rec_safe != rp.safe {
+        rep.safe_state_mismatch_ticks += 1;
+    }
+    if rec_safe {
+        return;
+    }
+    rep.controller_ticks += 1;
+    if rp.source != CommandSource::Controller {
+        return;
+    }
+    rep.compared_ticks += 1;
+    for j in 0..3 {
+        let d = rp.u[j] - recorded[j].0;
+        if d.is_finite() {
+            acc.sum_sq[j] += d * d;
+            acc.max_abs[j] = acc.max_abs[j].max(d.abs());
+        }
+    }
+}
+
+/// Whether `path` is a candump log (its first line that is not blank or a comment starts
+/// with `(`) rather than MCAP.
+///
+/// # Errors
+/// The file cannot be read.
+pub fn is_candump(path: &Path) -> Result<bool, GatewayError> {
+    use std::io::Read as _;
+    let mut head = [0u8; 512];
+    let mut f = std::fs::File::open(path).map_err(|e| crate::error::context(path.display(), e))?;
+    let n = f
+        .read(&mut head)
+        .map_err(|e| crate::error::context(path.display(), e))?;
+    Ok(crate::candump::looks_like_candump(&head[..n]))
 }
 
 fn compare(
@@ -330,6 +550,23 @@ pub fn table(r: &ReplayReport, controller: &str, fallback: Option<&str>) -> Stri
         format!("{} / {}", r.ticks_recorded, r.ticks_replayed),
     );
     row(&mut s, "frames fed", r.frames.to_string());
+    if r.format == "candump" {
+        row(
+            &mut s,
+            "candump: interface / own / other",
+            format!(
+                "{} / {} recorded gateway frames (its commands) / {} not fed",
+                r.interface.as_deref().unwrap_or("-"),
+                r.own_frames,
+                r.other_frames
+            ),
+        );
+        row(
+            &mut s,
+            "note",
+            "a candump log holds no operator requests: the replayed core stays idle".into(),
+        );
+    }
     row(
         &mut s,
         "requests / goals reconstructed",
