@@ -846,7 +846,7 @@ pub fn log_dir_table(dir: &Path, files: &[LogFileInfo]) -> String {
         files.len()
     );
     s.push_str(&format!(
-        "  {:<40} {:<20} {:>10} {:>9}  {:<24} {:<8} faults\n",
+        "  {:<40} {:<20} {:>10} {:>9}  {:<26} {:<8} faults\n",
         "file", "start (UTC)", "duration", "messages", "controller", "end"
     ));
     for f in files {
@@ -866,7 +866,7 @@ pub fn log_dir_table(dir: &Path, files: &[LogFileInfo]) -> String {
             faults = "-".into();
         }
         s.push_str(&format!(
-            "  {:<40} {:<20} {:>9.1}s {:>9}  {:<24} {:<8} {}\n",
+            "  {:<40} {:<20} {:>9.1}s {:>9}  {:<26} {:<8} {}\n",
             f.file, start, f.duration_s, f.messages, f.controller, f.end, faults
         ));
     }

@@ -402,8 +402,8 @@ fn compare_recorded(
         return;
     }
     rep.compared_ticks += 1;
-    for j in 0..3 {
-        let d = rp.u[j] - recorded[j].0;
+    for (j, (u, _)) in recorded.iter().enumerate() {
+        let d = rp.u[j] - u;
         if d.is_finite() {
             acc.sum_sq[j] += d * d;
             acc.max_abs[j] = acc.max_abs[j].max(d.abs());

@@ -42,7 +42,7 @@ fn frame(k: u64) -> Record {
         t_ns: k * 1_000_000,
         kernel_ts_ns: None,
         bus: 0,
-        frame: CanFrame::new_extended(0x0CF0_29E2, &(k as u64).to_le_bytes()).unwrap(),
+        frame: CanFrame::new_extended(0x0CF0_29E2, &k.to_le_bytes()).unwrap(),
     })
 }
 
@@ -130,7 +130,11 @@ fn a_log_rotates_by_size_and_every_file_reads_on_its_own() {
     // Each file but the last is closed at the first chunk boundary past the size.
     for p in &s.files[..s.files.len() - 1] {
         let len = std::fs::metadata(p).unwrap().len();
-        assert!(len >= 64 << 10 && len < 512 << 10, "{}: {len}", p.display());
+        assert!(
+            (64 << 10..512 << 10).contains(&len),
+            "{}: {len}",
+            p.display()
+        );
     }
     // Named by their own start time, in the same directory.
     for p in &s.files[1..] {

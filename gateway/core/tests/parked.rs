@@ -104,11 +104,11 @@ fn a_parked_machine_is_not_armed_and_does_not_move_until_reset_to_start() {
     );
     assert!(sim.gateway().faults().is_empty());
     let q = sim.gateway().estimate().q;
-    for j in 0..3 {
+    for (j, (q, start)) in q.iter().zip(cfg.machine.start_pose_rad()).enumerate() {
         assert!(
-            (q[j] - cfg.machine.start_pose_rad()[j]).abs() < 1.0 * DEG,
+            (q - start).abs() < 1.0 * DEG,
             "joint {j} at {:.2}° after the reset",
-            q[j].to_degrees()
+            q.to_degrees()
         );
     }
     // Armed: now a run starts.
