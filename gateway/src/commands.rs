@@ -1092,4 +1092,118 @@ mod tests {
         assert!(out.contains("UNUSABLE") && out.contains("corrupt"), "{out}");
         let _ = std::fs::remove_dir_all(&dir);
     }
+
+    /// Issue 14, item 5: `gateway log-info DIR` lists each file with its duration, faults
+    /// (a parked machine's trip once, as `not_armed(...)`), controller and how it ends; a file
+    /// that is not one of this gateway's logs is listed as unreadable, not skipped.
+    #[test]
+    fn log_info_of_a_directory_lists_every_file_with_faults_and_controller() {
+        use gateway_core::logging::{LogOptions, LogWriter};
+        use gateway_core::record::{Record, SafetyEvent, SafetyRecord};
+        use gateway_core::safety::Fault;
+        let dir = std::env::temp_dir().join(format!("gw-log-info-dir-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).unwrap();
+        let model = |mode: &str| {
+            let mut m = std::collections::BTreeMap::new();
+            m.insert("mode".to_string(), mode.to_string());
+            m.insert(
+                "model_sha256".to_string(),
+                "0123456789abcdef0123".to_string(),
+            );
+            ("model".to_string(), m)
+        };
+        let write = |name: &str, mode: &str, events: &[(u64, SafetyEvent, u64)], clean: bool| {
+            let w = LogWriter::create(LogOptions {
+                path: dir.join(name),
+                compression: gateway_core::config::Compression::None,
+                chunk_period_ms: 100,
+                queue_records: 1024,
+                bus_names: vec!["vcan0".into()],
+                unix_offset_ns: 1_767_225_600_000_000_000,
+                metadata: vec![gateway_core::logging::build_metadata(), model(mode)],
+            })
+            .unwrap();
+            let sink = w.sink();
+            for (t_ns, event, faults) in events {
+                assert!(sink.log_blocking(&Record::Safety(SafetyRecord {
+                    t_ns: *t_ns,
+                    event: *event,
+                    faults: *faults,
+                })));
+            }
+            let meta = if clean {
+                vec![("summary".to_string(), std::collections::BTreeMap::new())]
+            } else {
+                Vec::new()
+            };
+            w.finish(meta).unwrap();
+        };
+        let ws = Fault::Workspace.bit();
+        write(
+            "gateway-20260101T000000Z.mcap",
+            "nmpc",
+            &[
+                (
+                    1_000_000_000,
+                    SafetyEvent::NotArmed {
+                        fault: Fault::Workspace,
+                    },
+                    0,
+                ),
+                (
+                    1_000_000_000,
+                    SafetyEvent::Tripped {
+                        fault: Fault::Workspace,
+                        value: 0.4,
+                        limit: 0.0,
+                    },
+                    ws,
+                ),
+                (
+                    4_500_000_000,
+                    SafetyEvent::Tripped {
+                        fault: Fault::BoomSensorTimeout,
+                        value: 80.0,
+                        limit: 50.0,
+                    },
+                    ws | Fault::BoomSensorTimeout.bit(),
+                ),
+            ],
+            true,
+        );
+        write(
+            "gateway-20260101T010000Z.mcap",
+            "pid",
+            &[
+                (2_000_000_000, SafetyEvent::ResetRequested, 0),
+                (3_000_000_000, SafetyEvent::ResetRequested, 0),
+            ],
+            false,
+        );
+        std::fs::write(dir.join("notes.mcap"), b"not an MCAP file").unwrap();
+        let files = log_dir_info(&dir).unwrap();
+        let table = log_dir_table(&dir, &files);
+        eprintln!("{table}");
+        assert_eq!(files.len(), 3, "{files:?}");
+        // Oldest first; the unreadable file (no start time) comes first.
+        assert_eq!(files[0].file, "notes.mcap");
+        assert!(files[0].end.starts_with("unreadable"), "{:?}", files[0]);
+        let a = &files[1];
+        assert_eq!(a.file, "gateway-20260101T000000Z.mcap");
+        assert_eq!(a.faults, ["not_armed(workspace)", "boom_sensor_timeout"]);
+        assert!((a.duration_s - 3.5).abs() < 1e-6, "{a:?}");
+        assert_eq!(a.controller, "nmpc (model 0123456789ab)");
+        assert_eq!(a.end, "clean");
+        let b = &files[2];
+        assert!(b.faults.is_empty(), "{b:?}");
+        assert_eq!(b.controller, "pid");
+        assert_eq!(b.end, "cut");
+        assert!(
+            table.contains("not_armed(workspace),boom_sensor_timeout"),
+            "{table}"
+        );
+        assert!(log_dir_info(&dir.join("missing")).is_err());
+        let _ = std::fs::remove_dir_all(&dir);
+    }
 }

@@ -307,3 +307,50 @@ pub fn joint_goal(goal_id: u32, q_deg: [f64; 3]) -> Goal {
         q_rad: q_deg.map(|d| d.to_radians() as f32),
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn telemetry(mode: OperatingMode, faults: u64) -> Telemetry {
+        Telemetry {
+            mode,
+            q_rad: [0.0; 3],
+            qd_rad_s: [0.0; 3],
+            u: [0.0; 3],
+            engine_rpm: f32::NAN,
+            faults,
+            counters: [0; 4],
+            goal_id: 0,
+            waypoint: 0,
+        }
+    }
+
+    /// Issue 14, item 3: a machine faulted on nothing but the geometry reads as "not armed:
+    /// reset-to-start needed" with the command; any other fault names the faults.
+    #[test]
+    fn a_parked_machine_reads_as_not_armed_with_the_command() {
+        let cmd = "gateway remote --config bench.toml mode reset";
+        let parked = telemetry(OperatingMode::Faulted, Fault::Workspace.bit());
+        assert_eq!(
+            not_armed(&parked, cmd).as_deref(),
+            Some(
+                "not armed: reset-to-start needed (outside the workspace); type `gateway remote --config bench.toml mode reset`"
+            )
+        );
+        let line = format_telemetry(&parked, cmd);
+        assert!(line.contains("not armed: reset-to-start needed"), "{line}");
+        assert!(!line.contains("FAULTS"), "{line}");
+        let other = telemetry(
+            OperatingMode::Faulted,
+            Fault::Workspace.bit() | Fault::BoomSensorTimeout.bit(),
+        );
+        let why = not_armed(&other, cmd).unwrap();
+        assert!(
+            why.starts_with("not armed: FAULTS ") && why.contains("boom_sensor_timeout"),
+            "{why}"
+        );
+        assert_eq!(not_armed(&telemetry(OperatingMode::Idle, 0), cmd), None);
+        assert!(!format_telemetry(&telemetry(OperatingMode::Idle, 0), cmd).contains("armed"));
+    }
+}
