@@ -126,6 +126,9 @@ fn a_candump_l_session_replays_decodes_in_cantools_and_drives_a_gateway_through_
             .expect("candump (can-utils)"),
         "candump",
     );
+    // candump's socket is bound before the plant claims its addresses: the log starts with
+    // the plant's Address Claimed frames, which the replayed core needs (else peer_missing).
+    std::thread::sleep(Duration::from_millis(500));
     let mut plant = Proc(
         Command::new("nice")
             .args(["-n", "-15"])
@@ -265,6 +268,18 @@ fn a_candump_l_session_replays_decodes_in_cantools_and_drives_a_gateway_through_
         r["controller_ticks"].as_u64().unwrap() >= 50,
         "recorded motion ticks {}",
         r["controller_ticks"]
+    );
+    // The replayed core saw every device claim its address, as the recorded one did (its
+    // valve_mismatch is expected: the recorded motion against its own safe state).
+    let replayed = r["replayed_faults"].as_u64().unwrap();
+    let claims = gateway_core::fault::Fault::PeerMissing.bit()
+        | gateway_core::fault::Fault::PeerName.bit()
+        | gateway_core::fault::Fault::AddressLost.bit();
+    assert_eq!(
+        replayed & claims,
+        0,
+        "replayed faults {:?}",
+        gateway_core::fault::fault_names(replayed)
     );
     // Without --config a candump log is refused with the fix named.
     let out = Command::new(bin("gateway"))
