@@ -608,8 +608,12 @@ pub fn table(r: &ReplayReport, controller: &str, fallback: Option<&str>) -> Stri
         &mut s,
         "faults recorded / replayed",
         format!(
-            "{:?} / {:?}",
-            crate::fault::fault_names(r.recorded_faults),
+            "{} / {:?}",
+            if r.format == "candump" {
+                "- (a candump log holds none)".to_string()
+            } else {
+                format!("{:?}", crate::fault::fault_names(r.recorded_faults))
+            },
             crate::fault::fault_names(r.replayed_faults)
         ),
     );

@@ -86,6 +86,13 @@ fn a_candump_log_of_an_idle_session_replays_unfaulted_in_the_safe_state() {
     );
     assert_eq!(r.controller_ticks, 0);
     assert_eq!(r.safe_state_mismatch_ticks, 0);
+    // The table says what a candump replay is, and that the log holds no faults of its own.
+    let t = gateway_core::replay::table(&r, "pid", None);
+    assert!(
+        t.contains(&format!("vcan0 / {tx} recorded gateway frames")),
+        "{t}"
+    );
+    assert!(t.contains("- (a candump log holds none) / []"), "{t}");
     let _ = std::fs::remove_file(&path);
 }
 
