@@ -90,9 +90,10 @@ enum Cmd {
     /// Re-run the controller on a recorded log in simulated time; report how its commands
     /// differ from the recorded ones.
     Replay {
-        /// The MCAP log.
+        /// The MCAP log, or a can-utils log (`candump -l`), which needs `--config`.
         log: PathBuf,
-        /// Config to replay with (default: the one recorded in the log), e.g. a new controller.
+        /// Config to replay with (default: the one recorded in an MCAP log), e.g. a new
+        /// controller.
         #[arg(long)]
         config: Option<PathBuf>,
         /// Print the report as one JSON object.
@@ -106,10 +107,14 @@ enum Cmd {
     Train(gateway::training::cli::TrainArgs),
     /// Evaluate a model like the paper: ARMSE tables, markdown report, plots.
     Eval(gateway::training::cli::EvalArgs),
-    /// Summarise a log: metadata, messages per channel, safety and task events in order.
+    /// Summarise a log: metadata, messages per channel, safety and task events in order; or
+    /// list a directory of logs with duration, faults and the controller used.
     LogInfo {
-        /// The MCAP log.
+        /// The MCAP log, or a directory of them.
         log: PathBuf,
+        /// The directory listing as one JSON array.
+        #[arg(long)]
+        json: bool,
     },
     /// Validate a config file and print what it sets up.
     CheckConfig {
@@ -265,14 +270,23 @@ fn run(cli: Cli) -> Result<()> {
             }
         }
         Cmd::Replay { log, config, json } => {
+            let candump = gateway_core::replay::is_candump(&log)?;
             let cfg = match &config {
                 Some(p) => load(p)?,
+                None if candump => anyhow::bail!(
+                    "{}: a candump log holds no config: pass --config FILE (e.g. configs/bench-vcan.toml)",
+                    log.display()
+                ),
                 None => {
                     gateway_core::replay::log_config(&log, &gateway_core::config::configs_dir())?
                 }
             };
             let (law, name, fallback) = gateway_core::control::law_with_fallback(&cfg)?;
-            let r = gateway_core::replay::replay(&log, &cfg, law)?;
+            let r = if candump {
+                gateway_core::replay::replay_candump(&log, &cfg, law)?
+            } else {
+                gateway_core::replay::replay(&log, &cfg, law)?
+            };
             if json {
                 println!("{}", serde_json::to_string(&r)?);
             } else {
@@ -310,7 +324,15 @@ fn run(cli: Cli) -> Result<()> {
             print!("{}", gateway::training::cli::run_train(&a, &line)?);
         }
         Cmd::Eval(a) => print!("{}", gateway::training::cli::run_eval(&a)?),
-        Cmd::LogInfo { log } => print!("{}", commands::log_info(&log)?),
+        Cmd::LogInfo { log, json } if log.is_dir() => {
+            let files = commands::log_dir_info(&log)?;
+            if json {
+                println!("{}", serde_json::to_string(&files)?);
+            } else {
+                print!("{}", commands::log_dir_table(&log, &files));
+            }
+        }
+        Cmd::LogInfo { log, .. } => print!("{}", commands::log_info(&log)?),
         Cmd::CheckConfig { file } => print!("{}", commands::check_config(&file)?),
         Cmd::Keygen { file } => {
             commands::keygen(&file)?;

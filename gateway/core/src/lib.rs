@@ -33,14 +33,18 @@
 //!   (`SCHED_FIFO`, `mlockall`), the preallocated outputs, log records.
 //! - [`sim`]: the lockstep shell and the in-process bus.
 //! - [`transport`], [`link`], [`rt`], [`logging`], [`replay`]: the I/O side: transports, the
-//!   link endpoint, the real-time shell, MCAP writing, reading and metadata, log replay.
+//!   link endpoint, the real-time shell, MCAP writing, reading and metadata, log replay (of
+//!   MCAP logs and of can-utils logs, [`candump`]).
 //! - [`error`]: [`GatewayError`], [`error::ConfigError`], [`error::ControlError`] and the
 //!   I/O-context helper.
+//! - [`journal`]: the `/safety` events as stderr lines, off the loop thread (a parked
+//!   machine reads "not armed: reset-to-start needed" with the command to type).
 //! - [`persist`]: the latched faults kept across a restart (`safety.state_file`).
 //! - [`live`]: the live view, a Foxglove WebSocket server of the log's channels and a 3D scene
 //!   of the arm, fed from the tick by a bounded queue.
 #![deny(missing_docs)]
 
+pub mod candump;
 pub mod clock;
 pub mod collect;
 pub mod config;
@@ -49,6 +53,7 @@ pub mod core;
 pub mod error;
 pub mod estimator;
 pub mod fault;
+pub mod journal;
 pub mod link;
 pub mod live;
 pub mod logging;
