@@ -258,6 +258,16 @@ fn hybrid_learns_a_changed_plant() {
             r.hybrid.armse[j],
             r.offline.armse[j]
         );
+        // The drift estimate runs on the same predictions: finite, and moving them.
+        assert!(
+            r.drift.armse[j].is_finite(),
+            "joint {j}: drift {}",
+            r.drift.armse[j]
+        );
+        assert_ne!(
+            r.drift.armse[j], r.hybrid.armse[j],
+            "joint {j}: the drift estimate did nothing"
+        );
     }
 }
 

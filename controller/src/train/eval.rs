@@ -176,9 +176,18 @@ pub struct HybridResult {
     pub offline: JointArmse,
     /// Offline + online model.
     pub hybrid: JointArmse,
+    /// Offline + online model + the NMPC's disturbance estimate (`nmpc.disturbance_gain`
+    /// [`DRIFT_GAIN`], bound [`DRIFT_MAX_RAD_S`]): the drift of `G + H` on the last completed
+    /// horizon, fitted as a constant rate, filtered, added as `d (i + 2)` at step `i`.
+    pub drift: JointArmse,
     /// Online training calls that diverged (and reset H).
     pub diverged: u32,
 }
+
+/// The disturbance estimate's gain in [`HybridResult::drift`] (the experiment's ablation).
+pub const DRIFT_GAIN: f32 = 0.05;
+/// Its bound (rad/s).
+pub const DRIFT_MAX_RAD_S: f32 = 0.02;
 
 /// Runs the offline model and the hybrid `G + H` over `traj` as the NMPC would: H starts from
 /// its initial weights at the first tick (task start), and after each tick `t` the horizon of
@@ -209,6 +218,10 @@ pub fn hybrid_armse(
     let mut zg: Vec<Vec<f32>> = Vec::with_capacity(ticks.len());
     let mut off = Vec::with_capacity(ticks.len());
     let mut hyb = Vec::with_capacity(ticks.len());
+    let mut dri = Vec::with_capacity(ticks.len());
+    // rad per period (the trajectories are at the control period of the shipped model, 20 ms).
+    let drift_max = DRIFT_MAX_RAD_S * 0.02;
+    let mut drift = [0.0f32; JOINTS];
     let mut target = vec![0.0f32; model.op];
     let mut actual = vec![0.0f32; n3];
     let mut diverged = 0;
@@ -229,6 +242,28 @@ pub fn hybrid_armse(
             }
             if target[..n3].iter().all(|v| v.is_finite()) {
                 h_model.push_sample(&xs[k - n], &target);
+                // The drift of G + H (H as it is now, as the NMPC computes it) on that window.
+                h_model.predict(&xs[k - n], &mut ch, &mut tape);
+                let mut z = zg[k - n].clone();
+                for i in 0..n3 {
+                    z[i] += tape.out[i];
+                }
+                let mut dq_w = vec![0.0f32; n3];
+                model.denormalize_output(&z, &mut dq_w);
+                let (mut num, mut den) = ([0.0f32; JOINTS], 0.0f32);
+                for i in 0..n {
+                    let w = (i + 2) as f32;
+                    den += w * w;
+                    for j in 0..JOINTS {
+                        num[j] += w * (actual[i * JOINTS + j] - dq_w[i * JOINTS + j]);
+                    }
+                }
+                for j in 0..JOINTS {
+                    let d = (num[j] / den).clamp(-drift_max, drift_max);
+                    if d.is_finite() {
+                        drift[j] += DRIFT_GAIN * (d - drift[j]);
+                    }
+                }
             }
         }
         // Predictions at t: offline, and offline + H.
@@ -242,8 +277,12 @@ pub fn hybrid_armse(
         let mut dq_h = vec![0.0f32; n3];
         model.denormalize_output(&z, &mut dq_h);
         let p_hyb: Vec<f32> = (0..n3).map(|i| dq_h[i] + q0[i % JOINTS]).collect();
+        let p_drift: Vec<f32> = (0..n3)
+            .map(|i| p_hyb[i] + (i / JOINTS + 2) as f32 * drift[i % JOINTS])
+            .collect();
         off.push((t, horizon_rmse(traj, t, &p_off, n)));
         hyb.push((t, horizon_rmse(traj, t, &p_hyb, n)));
+        dri.push((t, horizon_rmse(traj, t, &p_drift, n)));
         // After the command: the online update.
         if h_model.train().outcome == crate::online::TrainOutcome::Diverged {
             diverged += 1;
@@ -252,6 +291,7 @@ pub fn hybrid_armse(
     HybridResult {
         offline: JointArmse::from_series(off),
         hybrid: JointArmse::from_series(hyb),
+        drift: JointArmse::from_series(dri),
         diverged,
     }
 }

@@ -414,6 +414,10 @@ pub fn mismatch(model: &Ssmp, ho: &HeldOut) -> Mismatch {
     }
 }
 
+/// One gear of the hybrid table: label, then the ARMSE per joint offline, with H, and with H
+/// and the drift estimate.
+pub type HybridRow = (String, [f64; 3], [f64; 3], [f64; 3]);
+
 /// Everything `gateway eval` measured.
 #[derive(Debug, Clone, Default)]
 pub struct EvalResults {
@@ -421,8 +425,8 @@ pub struct EvalResults {
     pub prediction: Vec<(String, Option<[f64; 3]>, [f64; 3])>,
     /// `((h, N), ARMSE per joint)`, mean over the unloaded trajectories.
     pub grid: Vec<((usize, usize), [f64; 3])>,
-    /// `(label, offline, hybrid)` per joint under the payload.
-    pub hybrid: Vec<(String, [f64; 3], [f64; 3])>,
+    /// `(label, offline, hybrid, hybrid with the drift estimate)` per joint under the payload.
+    pub hybrid: Vec<HybridRow>,
     /// Percentage decrease of the arm ARMSE, rows loops, columns rates.
     pub online: Vec<Vec<f64>>,
     /// Under the payload, per gear: G's mean signed error (actual minus predicted) at step N,
@@ -585,6 +589,7 @@ pub fn evaluate(
             GEAR_NAMES[Gear::ALL.iter().position(|g| *g == ho.gear).unwrap_or(0)].to_string(),
             scored_armse(&r.offline, &ho.scored),
             scored_armse(&r.hybrid, &ho.scored),
+            scored_armse(&r.drift, &ho.scored),
         ));
     }
 
@@ -905,16 +910,17 @@ pub fn markdown(res: &EvalResults, m: &SsmpWeights, opts: &EvalOptions) -> Strin
     );
     let _ = writeln!(
         s,
-        "| gear | swing offline | swing hybrid | boom offline | boom hybrid | arm offline | arm hybrid | decrease swing / boom / arm | paper decrease swing / boom / arm |"
+        "| gear | swing offline | swing hybrid | boom offline | boom hybrid | arm offline | arm hybrid | decrease swing / boom / arm | with the drift estimate | paper decrease swing / boom / arm |"
     );
-    let _ = writeln!(s, "|---|---|---|---|---|---|---|---|---|");
-    for (i, (label, off, hyb)) in res.hybrid.iter().enumerate() {
+    let _ = writeln!(s, "|---|---|---|---|---|---|---|---|---|---|");
+    for (i, (label, off, hyb, dri)) in res.hybrid.iter().enumerate() {
         let d = |j: usize| 100.0 * (1.0 - hyb[j] / off[j]);
+        let dd = |j: usize| 100.0 * (1.0 - dri[j] / off[j]);
         let p = PAPER_HYBRID.get(i).map_or([f64::NAN; 6], |r| r.1);
         let pd = |j: usize| 100.0 * (1.0 - p[2 * j + 1] / p[2 * j]);
         let _ = writeln!(
             s,
-            "| {label} | {} | **{}** | {} | **{}** | {} | **{}** | {:.0} % / {:.0} % / {:.0} % | {:.0} % / {:.0} % / {:.0} % |",
+            "| {label} | {} | **{}** | {} | **{}** | {} | **{}** | {:.0} % / {:.0} % / {:.0} % | {:.0} % / {:.0} % / {:.0} % | {:.0} % / {:.0} % / {:.0} % |",
             e(off[0]),
             e(hyb[0]),
             e(off[1]),
@@ -924,11 +930,20 @@ pub fn markdown(res: &EvalResults, m: &SsmpWeights, opts: &EvalOptions) -> Strin
             d(0),
             d(1),
             d(2),
+            dd(0),
+            dd(1),
+            dd(2),
             pd(0),
             pd(1),
             pd(2)
         );
     }
+    let _ = writeln!(
+        s,
+        "\n*With the drift estimate*: G + H plus the NMPC's disturbance estimate (`nmpc.disturbance_gain` {}, bound {} rad/s): the error of G + H on the last completed horizon fitted as a constant rate, filtered, added to the prediction. Where it makes the ARMSE worse than H alone, the mismatch under the payload is not a slow drift that a 0.2 s-old estimate can follow.",
+        controller::train::eval::DRIFT_GAIN,
+        controller::train::eval::DRIFT_MAX_RAD_S
+    );
     if !res.mismatch.is_empty() {
         let _ = writeln!(
             s,
@@ -1019,7 +1034,7 @@ pub fn to_json(res: &EvalResults, m: &SsmpWeights) -> Value {
         "model": {"h": m.meta.history_len, "N": m.meta.horizon, "j": m.meta.hidden, "steps": m.meta.provenance.steps, "seed": m.meta.provenance.seed},
         "prediction": res.prediction.iter().map(|(l, b, o)| json!({"trajectory": l, "baseline": b.as_ref().map(j3), "ssmp": j3(o)})).collect::<Vec<_>>(),
         "grid": res.grid.iter().map(|((h, n), a)| json!({"h": h, "N": n, "armse": j3(a)})).collect::<Vec<_>>(),
-        "hybrid": res.hybrid.iter().map(|(l, o, h)| json!({"gear": l, "offline": j3(o), "hybrid": j3(h)})).collect::<Vec<_>>(),
+        "hybrid": res.hybrid.iter().map(|(l, o, h, d)| json!({"gear": l, "offline": j3(o), "hybrid": j3(h), "hybrid_drift": j3(d)})).collect::<Vec<_>>(),
         "loaded_mismatch": res.mismatch.iter().map(|(l, m)| json!({"trajectory": l, "mean_error_step_n": j3(&m.mean_n), "rms_step_n": j3(&m.rms_n), "constant_correction_decrease_percent": j3(&m.offset_decrease), "linear_whole_run_decrease_percent": j3(&m.linear_in_sample_decrease), "linear_first_to_second_half_decrease_percent": j3(&m.linear_second_half_decrease)})).collect::<Vec<_>>(),
         "online_grid": res.online.iter().enumerate().map(|(i, row)| json!({"loops": GRID_LOOPS[i], "arm_decrease_percent": GRID_RATES.iter().zip(row).map(|(r, d)| json!({"learning_rate": r, "decrease": d})).collect::<Vec<_>>()})).collect::<Vec<_>>(),
         "ticks": res.ticks.iter().map(|(l, t, k)| json!({"trajectory": l, "ticks": t, "scored": k})).collect::<Vec<_>>(),
