@@ -15,7 +15,9 @@ The same arithmetic as `nmpc-bench` (controller/src/bin/nmpc_bench.rs), one thre
   ring, learning rate 1e-3.
 
 Weights are random (the arithmetic does not depend on the values). Prints one JSON line with
-the keys of nmpc-bench (`predict_ms_median`, ..., `tick_ms_p99`) plus `peer`.
+the keys of nmpc-bench (`predict_ms_median`, ..., `tick_ms_p99`) plus `peer` and
+`cpu_per_wall` (process CPU time over wall time of the measured ticks: about 1 when the
+framework keeps to one thread).
 
     python tick_peer.py --framework jax|torch [--h 20 --j 128 --N 10] [--ticks 1000]
 """
@@ -76,6 +78,8 @@ def report(peer, h, j, n, times, ticks):
         out[f"{name}_ms_median"] = round(percentile(times[name], 0.5), 4)
         out[f"{name}_ms_p99"] = round(percentile(times[name], 0.99), 4)
     out["ticks"] = ticks
+    # Process CPU time over wall time of the measured ticks: about 1 on one thread.
+    out["cpu_per_wall"] = round(sum(times["cpu"]) / sum(times["tick"]), 3)
     print(json.dumps(out))
 
 
@@ -183,7 +187,7 @@ def run_jax(h, j, n, ticks, warmup):
     key = jax.random.PRNGKey(0)
     r_pos = jnp.asarray(np.tile([0.6, 0.4, -0.3], (n, 1)).astype(np.float32))
     r_vel = jnp.zeros((n, JOINTS), jnp.float32)
-    times = {k: [] for k in ("predict", "online", "nmpc", "tick")}
+    times = {k: [] for k in ("predict", "online", "nmpc", "tick", "cpu")}
     count = 0
     f_old = jnp.zeros(j, jnp.float32)
     for k in range(warmup + ticks):
@@ -191,7 +195,7 @@ def run_jax(h, j, n, ticks, warmup):
         hist = cells.reshape(-1)
         u_old = jnp.asarray(rng.uniform(0, 1, nu).astype(np.float32))
         y_now = jnp.asarray(rng.uniform(-0.1, 0.1, JOINTS).astype(np.float32))
-        t0 = time.perf_counter()
+        c0, t0 = time.process_time(), time.perf_counter()
         f, gf, hh, y_old = predict(gp, hp, cells, hist, f_old, u_old)
         f_old = f
         jax.block_until_ready(y_old)
@@ -205,10 +209,10 @@ def run_jax(h, j, n, ticks, warmup):
             hp, ring_x, ring_t, k % RING, x, y_old, max(count, BATCH), key
         )
         jax.block_until_ready(hp)
-        t3 = time.perf_counter()
+        t3, c3 = time.perf_counter(), time.process_time()
         if k >= warmup:
             for name, a, b in (("predict", t0, t1), ("nmpc", t1, t2), ("online", t2, t3),
-                               ("tick", t0, t3)):
+                               ("tick", t0, t3), ("cpu", c0, c3)):
                 times[name].append((b - a) * 1e3)
     report("jax-jit " + jax.__version__, h, j, n, times, ticks)
 
@@ -259,14 +263,14 @@ def run_torch(h, j, n, ticks, warmup):
     r_pos = torch.tensor([0.6, 0.4, -0.3]).repeat(n, 1)
     r_vel = torch.zeros(n, JOINTS)
     gen = torch.Generator().manual_seed(0)
-    times = {k: [] for k in ("predict", "online", "nmpc", "tick")}
+    times = {k: [] for k in ("predict", "online", "nmpc", "tick", "cpu")}
     count = 0
     for k in range(warmup + ticks):
         cells = torch.rand(h, CELL)
         hist = cells.reshape(-1)
         u_old = torch.rand(nu)
         y_now = torch.rand(JOINTS) * 0.2 - 0.1
-        t0 = time.perf_counter()
+        c0, t0 = time.process_time(), time.perf_counter()
         with torch.no_grad():
             f = lstm(cells)
             gf = p["g1f"] @ f
@@ -297,10 +301,10 @@ def run_torch(h, j, n, ticks, warmup):
             with torch.no_grad():
                 for w, d in zip(hp.values(), grads):
                     w -= 1e-3 * d
-        t3 = time.perf_counter()
+        t3, c3 = time.perf_counter(), time.process_time()
         if k >= warmup:
             for name, a, b in (("predict", t0, t1), ("nmpc", t1, t2), ("online", t2, t3),
-                               ("tick", t0, t3)):
+                               ("tick", t0, t3), ("cpu", c0, c3)):
                 times[name].append((b - a) * 1e3)
         del costs
     report("pytorch-eager " + torch.__version__, h, j, n, times, ticks)
