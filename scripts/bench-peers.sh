@@ -18,10 +18,13 @@
 #   (absolute times drift on a shared machine); the table shows the median over rounds and
 #   the range of the per-round ratios.
 # - --quick: one round, fewer ticks and steps (a smoke run, not figures to quote).
+# - Every measured process is pinned to one CPU (taskset -c PEERS_CPU, default the last one):
+#   JAX-jit left free keeps a second thread busy (process CPU time 1.35x its wall time in
+#   the measured ticks; tick_peer.py's cpu_per_wall) and runs slower than pinned.
 #
 # Environment: CARGO_TARGET_DIR (default ./target), PEERS_VENV (default target/peers-venv),
 # PEERS_INSTALL_TIMEOUT (seconds per pip install, default 900), PEERS_OUT (directory for the raw
-# lines, default target/bench-peers).
+# lines, default target/bench-peers), PEERS_CPU (the CPU the runs are pinned to).
 set -euo pipefail
 
 ROOT=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
@@ -52,16 +55,17 @@ while [ $# -gt 0 ]; do
 done
 if [ "$QUICK" = 1 ]; then
     : "${ROUNDS:=1}"
-    TICKS=100 WARMUP=20 TORCH_TICKS=30 TORCH_WARMUP=5 STEPS=5
+    TICKS=200 WARMUP=200 TORCH_TICKS=30 TORCH_WARMUP=5 STEPS=5
 else
-    : "${ROUNDS:=3}"
-    TICKS=1000 WARMUP=200 TORCH_TICKS=300 TORCH_WARMUP=30 STEPS=20
+    : "${ROUNDS:=5}"
+    TICKS=1000 WARMUP=200 TORCH_TICKS=300 TORCH_WARMUP=30 STEPS=40
 fi
 
 TD=${CARGO_TARGET_DIR:-$ROOT/target}
 VENV=${PEERS_VENV:-$ROOT/target/peers-venv}
 OUT=${PEERS_OUT:-$ROOT/target/bench-peers}
 TIMEOUT=${PEERS_INSTALL_TIMEOUT:-900}
+PIN_CPU=${PEERS_CPU:-$(($(nproc) - 1))}
 mkdir -p "$OUT"
 RAW="$OUT/raw.tsv"
 LOG="$OUT/stderr.log"
@@ -81,6 +85,10 @@ AVX2=$(has_flag avx2)
 AVX512F=$(has_flag avx512f)
 DATE=$(date -u +%Y-%m-%dT%H:%MZ)
 MACHINE="$CPU_MODEL (family $CPU_FAMILY), $CPU_COUNT CPUs, avx2 $AVX2, avx512f $AVX512F, $DATE"
+command -v taskset >/dev/null || {
+    echo "bench-peers: taskset (util-linux) is needed to pin the runs to one CPU" >&2
+    exit 1
+}
 say "machine: $MACHINE"
 
 # --- the venv and the peers -----------------------------------------------------------
@@ -153,6 +161,8 @@ torch_tick() {
         --ticks "$TORCH_TICKS" --warmup "$TORCH_WARMUP"
 }
 
+# From here on this shell and every run it starts stay on one CPU (the build above did not).
+taskset -cp "$PIN_CPU" $$ >/dev/null
 T_START=$(date +%s)
 for ROUND in $(seq 1 "$ROUNDS"); do
     say "round $ROUND of $ROUNDS"
@@ -179,7 +189,7 @@ done
 RUN_S=$(($(date +%s) - T_START))
 
 # --- the table and the JSON line ------------------------------------------------------
-BP_MACHINE=$MACHINE BP_JAX=$JAX_STATUS BP_TORCH=$TORCH_STATUS BP_JAX_S=$JAX_INSTALL_S \
+BP_MACHINE=$MACHINE BP_CPU=$PIN_CPU BP_JAX=$JAX_STATUS BP_TORCH=$TORCH_STATUS BP_JAX_S=$JAX_INSTALL_S \
     BP_TORCH_S=$TORCH_INSTALL_S BP_QUICK=$QUICK BP_ROUNDS=$ROUNDS BP_RUN_S=$RUN_S \
     python3 - "$RAW" <<'EOF'
 import json, os, statistics, sys
@@ -221,11 +231,11 @@ def fmt_ratio(v):
     return f"{mid:.2f}×" if len(v) == 1 else f"{mid:.2f}× ({lo:.2f}–{hi:.2f})"
 
 print()
-print(f"Machine: {machine}. One thread each; {rounds} round(s)" + (" (--quick: a smoke run)" if quick else "") + ".")
+print(f"Machine: {machine}. One thread each, pinned to CPU {E['BP_CPU']}; {rounds} round(s)" + (" (--quick: a smoke run)" if quick else "") + ".")
 print()
 print("| h, j, N | path | ours tick ms median (p99) | JAX-jit tick | JAX / ours | PyTorch eager tick | PyTorch / ours |")
 print("|---|---|---|---|---|---|---|")
-out = {"machine": machine, "quick": quick, "rounds": rounds, "peers": status,
+out = {"machine": machine, "pinned_cpu": int(E["BP_CPU"]), "quick": quick, "rounds": rounds, "peers": status,
        "install_s": install_s, "tick": [], "train": None}
 for hjn in ("20,128,10", "10,64,5"):
     for path, jtag in (("avx2", "jax-avx2"), ("auto", "jax")):
