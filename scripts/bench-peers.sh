@@ -43,7 +43,7 @@ while [ $# -gt 0 ]; do
             shift
             ;;
         -h | --help)
-            sed -n '2,25p' "$0"
+            awk 'NR > 1 && /^#/ { sub(/^# ?/, ""); print; next } NR > 1 { exit }' "$0"
             exit 0
             ;;
         *)
@@ -244,10 +244,12 @@ for hjn in ("20,128,10", "10,64,5"):
         jr = ratios(jt, ours, "tick_ms_median")
         tr = ratios(tt, ours, "tick_ms_median")
         jlabel = "JAX AVX2-limited" if path == "avx2" else "JAX"
-        print(f"| {hjn.replace(',', ', ')} | {path} | {fmt_ms(ours, None)} | "
-              f"{fmt_ms(jt, 'jax')} {jlabel} | {fmt_ratio(jr) if status['jax'] == 'ok' else '–'} | "
-              f"{fmt_ms(tt, 'torch')} | {fmt_ratio(tr) if status['torch'] == 'ok' else '–'} |")
         simd = next((d.get("simd") for d in rows.get(ours, {}).values() if "simd" in d), None)
+        plabel = ("avx2 (JAX: max ISA AVX2)" if path == "avx2"
+                  else f"auto = {simd} (JAX: unrestricted)")
+        print(f"| {hjn.replace(',', ', ')} | {plabel} | {fmt_ms(ours, None)} | "
+              f"{fmt_ms(jt, 'jax')} | {fmt_ratio(jr) if status['jax'] == 'ok' else '–'} | "
+              f"{fmt_ms(tt, 'torch')} | {fmt_ratio(tr) if status['torch'] == 'ok' else '–'} |")
         out["tick"].append({
             "h_j_N": hjn, "path": path, "simd": simd,
             "ours_tick_ms_median": med(ours, "tick_ms_median"),
@@ -274,6 +276,23 @@ print(f"| one Adam step | {os_} | {ps} | {fmt_ratio(rr) if status['torch'] == 'o
 out["train"] = {"ours_samples_per_s": o, "torch_samples_per_s": p,
                 "torch_cpu_per_wall": med(pt, "cpu_per_wall"),
                 "ours_over_torch": [round(x, 3) for x in rr]}
+print()
+# The targets of issue 15, judged on the medians over rounds (ratios: median of the rounds).
+t = out["tick"][0]
+def verdict(ok):
+    return "n/a" if ok is None else ("met" if ok else "NOT met")
+m, p99 = t["ours_tick_ms_median"], t["ours_tick_ms_p99"]
+jm = statistics.median(t["jax_over_ours"]) if t["jax_over_ours"] else None
+tm = statistics.median(out["train"]["ours_over_torch"]) if out["train"]["ours_over_torch"] else None
+targets = [
+    ("tick median <= 0.5 ms (h20 j128 N10, avx2)", m, None if m is None else m <= 0.5),
+    ("tick p99 <= 0.8 ms (h20 j128 N10, avx2)", p99, None if p99 is None else p99 <= 0.8),
+    (">= 3x JAX-jit AVX2-limited (h20 j128 N10)", jm, None if jm is None else jm >= 3.0),
+    (">= 2x PyTorch training samples/s", tm, None if tm is None else tm >= 2.0),
+]
+print("Issue 15 targets: " + "; ".join(
+    f"{name}: {'–' if v is None else f'{v:.3g}'} {verdict(ok)}" for name, v, ok in targets) + ".")
+out["targets"] = {name: {"value": v, "met": ok} for name, v, ok in targets}
 print()
 vers = sorted({d["peer"] for t in rows.values() for d in t.values() if "peer" in d})
 print("Peers: " + (", ".join(vers) if vers else "none") + "; "
