@@ -115,7 +115,7 @@ install_peer() {
     printf -v "${name}_INSTALL_S" %s "$(($(date +%s) - t0))"
     if [ "$rc" = 0 ] && "$PY" -c "import $module" 2>>"$LOG"; then
         printf -v "${name}_STATUS" ok
-        say "$name installed in $(($(date +%s) - t0)) s"
+        say "$name installed in $(eval echo "\$${name}_INSTALL_S") s"
     else
         printf -v "${name}_STATUS" "not installed (pip rc %s)" "$rc"
         say "WARNING: $name did NOT install (pip rc $rc, see $LOG): its columns say 'not installed'"
