@@ -248,6 +248,8 @@ struct Matrix {
     goal_id: u32,
     /// Expected trips by (fault names, from µs, to µs), checked against the MCAP logs.
     trips: Vec<(Vec<String>, f64, f64, usize)>,
+    /// Trips during a reset-to-start since the last scenario row (the reset was sent again).
+    reset_retrips: Vec<String>,
 }
 
 fn ids(bus: &BusMap) -> (u32, u32, u32, u32) {
@@ -323,7 +325,10 @@ impl Matrix {
     /// Resets after a trip, until idle with nothing latched; returns when the (first) reset
     /// was sent. A reset is refused while a fault's cause is still there (a sensor whose
     /// estimate has not refilled its window just after the fault was cleared): it is sent
-    /// again every 2 s while the gateway stays faulted, for up to 90 s.
+    /// again every 2 s while the gateway stays faulted, for up to 90 s. A trip during the
+    /// reset-to-start itself (seen once: `no_response` at 0.96 of its bound while the boom
+    /// rose from the pose a stuck spool had pushed it to) is answered as an operator would,
+    /// with another reset, and recorded in `reset_retrips` for the scenario's row.
     fn reset(&mut self) -> f64 {
         std::thread::sleep(Duration::from_millis(300));
         let t = unix_us();
@@ -340,12 +345,25 @@ impl Matrix {
             if let Some(v) = &last {
                 self.station.last = last.clone();
                 if !mode_is(v, "faulted") {
-                    break;
+                    // Reset-to-start under way: until idle with nothing latched, or faulted
+                    // again.
+                    let v = self.station.until(
+                        Duration::from_secs(60),
+                        "idle with nothing latched, or faulted again",
+                        |v| (mode_is(v, "idle") && v["faults"] == 0) || mode_is(v, "faulted"),
+                    );
+                    if !mode_is(&v, "faulted") {
+                        break;
+                    }
+                    let names = faults(&v).join(", ");
+                    println!("fault_matrix: reset-to-start tripped ({names}); reset again");
+                    self.reset_retrips.push(names);
                 }
             }
             assert!(
                 Instant::now() < end,
-                "the gateway stayed faulted through 90 s of resets: {last:?}"
+                "the gateway stayed faulted through 90 s of resets: {:?}",
+                self.station.last
             );
         }
         self.armed();
@@ -367,6 +385,8 @@ impl Matrix {
         inject: &mut dyn FnMut(&mut Self) -> f64,
         clear: &mut dyn FnMut(&mut Self),
     ) {
+        // Retrips of earlier resets (not this scenario's) are not this row's.
+        self.reset_retrips.clear();
         let mut row = Row {
             scenario: scenario.into(),
             requirement: requirement.into(),
@@ -429,14 +449,24 @@ impl Matrix {
         });
         let matched = names.iter().any(|n| expected.contains(&n.as_str()));
         row.reaction_ms = react;
+        let retrips = std::mem::take(&mut self.reset_retrips);
         row.observed = format!(
-            "latched {}; safe state {}; run refused while latched: {}; valve opened before reset: {}; re-armed after reset",
+            "latched {}; safe state {}; run refused while latched: {}; valve opened before reset: {}; re-armed after reset{}",
             names.join(", "),
             react.map_or("NOT SEEN".into(), |r| format!(
                 "{r:.1} ms after the fault began"
             )),
             if refused { "yes" } else { "NO" },
             if opened { "YES" } else { "no" },
+            if retrips.is_empty() {
+                String::new()
+            } else {
+                format!(
+                    " (reset-to-start tripped {} and was reset again: {})",
+                    retrips.len(),
+                    retrips.join("; ")
+                )
+            },
         );
         row.pass = matched
             && refused
@@ -789,6 +819,7 @@ fn fault_matrix_on_vcan0() {
         rows: Vec::new(),
         goal_id: 100,
         trips: Vec::new(),
+        reset_retrips: Vec::new(),
     };
     m.armed();
     let kernel = std::fs::read_to_string("/proc/sys/kernel/osrelease").unwrap_or_default();
