@@ -2,12 +2,12 @@
 //! energy went in that interval (shaft, pump hydraulic, line reliefs, metering), beside the
 //! swing's angle, rate and command: which phase of the task costs what, for tuning.
 //!
-//! `cargo run --release -p gateway --example energy_trace -- [EVERY] [table.key=value ...]`
+//! `cargo run --release -p gateway --example energy_trace -- [EVERY] [--pid GEAR] [table.key=value ...]`
 
 use std::path::Path;
 
 use drivers::link::ModeRequest;
-use gateway_core::config::GatewayConfig;
+use gateway::experiment::scenario::{self, Law};
 use gateway_core::core::GatewayOptions;
 use gateway_core::record::{Mode, Record};
 use gateway_core::sim::Simulation;
@@ -21,24 +21,27 @@ fn main() -> anyhow::Result<()> {
         }
         None => 5,
     };
-    let mut text = String::from("include = \"demo.toml\"\n");
-    let mut tables: std::collections::BTreeMap<String, Vec<String>> = Default::default();
-    for a in &args {
-        let (k, v) = a
-            .split_once('=')
-            .ok_or_else(|| anyhow::anyhow!("{a}: key=value"))?;
-        let (t, key) = k
-            .rsplit_once('.')
-            .ok_or_else(|| anyhow::anyhow!("{k}: table.key"))?;
-        tables
-            .entry(t.into())
-            .or_default()
-            .push(format!("{key} = {v}"));
+    // `--pid GEAR`: the PID baseline at that gear instead of the NMPC.
+    let mut law = Law::Nmpc;
+    if let Some(k) = args.iter().position(|a| a == "--pid") {
+        let gear = args.get(k + 1).map(String::as_str);
+        law = Law::Pid(match gear {
+            Some("low") => "low",
+            Some("medium") => "medium",
+            Some("high") => "high",
+            other => anyhow::bail!("--pid needs low, medium or high, not {other:?}"),
+        });
+        args.drain(k..k + 2);
     }
-    for (t, kv) in &tables {
-        text.push_str(&format!("[{t}]\n{}\n", kv.join("\n")));
-    }
-    let cfg = GatewayConfig::from_toml_str(&text, Path::new("configs"))?;
+    let overrides = args
+        .iter()
+        .map(|a| {
+            a.split_once('=')
+                .map(|(k, v)| (k.to_string(), v.to_string()))
+                .ok_or_else(|| anyhow::anyhow!("{a}: table.key=value"))
+        })
+        .collect::<anyhow::Result<Vec<_>>>()?;
+    let cfg = scenario::config(Path::new("configs"), law, &overrides)?;
     let task =
         gateway_core::task::TaskFile::load(&cfg.resolve_path(cfg.task.file.as_ref().unwrap()))?;
     let (law, _, _) = gateway_core::control::law_with_fallback(&cfg)?;
